@@ -1,0 +1,246 @@
+"""Typed daemon configuration loaded from TOML.
+
+Every key is declared by a dataclass field; an unknown key, a wrong type or an
+out-of-range value is a :class:`ConfigError` naming the file and the dotted key,
+so a typo can never silently fall back to a default (Klipper's lesson: an option
+no code reads is an error).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+
+class ConfigError(ValueError):
+    """A configuration file is invalid; the message names the file and key."""
+
+
+def _spec(default: Any = dataclasses.MISSING, *, lo: float | None = None, hi: float | None = None,
+          doc: str = "", factory: Any = dataclasses.MISSING) -> Any:
+    """A dataclass field with an allowed numeric range [lo, hi] and a one-line doc."""
+    meta = {"lo": lo, "hi": hi, "doc": doc}
+    if factory is not dataclasses.MISSING:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class ApiConfig:
+    socket: str = _spec("", doc="Unix socket path; empty = $XDG_RUNTIME_DIR/desectd.sock")
+    max_request_bytes: int = _spec(1 << 20, lo=1024, hi=64 << 20)
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    interface: Literal["socketcan", "socketcand", "virtual"] = _spec("socketcan")
+    channel: str = _spec("can0")
+    bitrate: int = _spec(1_000_000, lo=10_000, hi=1_000_000)
+    host: str = _spec("127.0.0.1", doc="socketcand only")
+    port: int = _spec(29536, lo=0, hi=65535, doc="socketcand only; 0 = given by the simulator")
+    cycle_hz: float = _spec(250.0, lo=10.0, hi=1000.0)
+    master_node_id: int = _spec(127, lo=1, hi=127)
+    master_heartbeat_ms: int = _spec(20, lo=1, hi=1000, doc="the daemon's own heartbeat period")
+    consumer_heartbeat_ms: int = _spec(100, lo=10, hi=65535,
+                                       doc="written to every drive's 0x1016: the drive stops if "
+                                           "the daemon is silent this long")
+    node_heartbeat_ms: int = _spec(20, lo=1, hi=65535, doc="each drive's producer period 0x1017")
+    node_heartbeat_timeout_ms: int = _spec(100, lo=2, hi=65535,
+                                           doc="a drive silent this long is a FAULT")
+    sdo_timeout_s: float = _spec(0.3, lo=0.01, hi=10.0)
+    tpdo_wait_us: int = _spec(1500, lo=50, hi=100_000,
+                              doc="how long a cycle waits for the TPDOs after SYNC")
+    stale_cycles_fault: int = _spec(5, lo=1, hi=1000,
+                                    doc="consecutive cycles without a TPDO from a node → FAULT")
+    overrun_fault: int = _spec(0, lo=0, hi=1_000_000,
+                               doc="consecutive overruns that latch FAULT; 0 = only count them")
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """Settings written to every drive at bring-up and read back."""
+
+    mode: Literal["csp", "pp"] = _spec("csp", doc="pp is the fallback for drives without CSP")
+    vendor_id: int = _spec(0x9A, lo=0, hi=0xFFFFFFFF, doc="0x1018:1 expected (Elmo = 0x9A)")
+    product_code: int = _spec(-1, lo=-1, hi=0xFFFFFFFF, doc="0x1018:2 expected; -1 = any")
+    abort_connection_option: int = _spec(3, lo=1, hi=3,
+                                         doc="0x6007: 1 fault, 2 disable voltage, 3 quick stop; "
+                                             "0 (no action) is refused")
+    comm_error_behaviour: int = _spec(0, lo=0, hi=2, doc="0x1029:1: 0 pre-operational, 2 stopped")
+    quick_stop_option: int = _spec(2, lo=0, hi=8, doc="0x605A")
+    quick_stop_decel: float = _spec(200.0, lo=0.001, doc="0x6085 in axis units/s^2")
+    following_error_window: float = _spec(2.0, lo=0.0, doc="0x6065 in axis units; 0 = off")
+    following_error_timeout_ms: int = _spec(50, lo=0, hi=65535, doc="0x6066")
+    enable_timeout_s: float = _spec(1.0, lo=0.01, hi=30.0)
+
+
+@dataclass(frozen=True)
+class AxisConfig:
+    name: str
+    node_id: int = _spec(lo=1, hi=127)
+    counts_per_unit: float = _spec(lo=1e-6, hi=1e9)
+    min_counts: int = _spec(lo=-(2**31), hi=2**31 - 1)
+    max_counts: int = _spec(lo=-(2**31), hi=2**31 - 1)
+    max_velocity: float = _spec(lo=1e-6, doc="axis units/s")
+    max_acceleration: float = _spec(lo=1e-6, doc="axis units/s^2")
+    unit: Literal["mm", "deg"] = _spec("mm")
+
+    def counts(self, units: float) -> int:
+        return int(round(units * self.counts_per_unit))
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """What ``desectd --sim`` asks of the simulator it starts."""
+
+    seed: int = _spec(0, lo=0, hi=2**32 - 1)
+    start_timeout_s: float = _spec(20.0, lo=1.0, hi=300.0)
+
+
+@dataclass(frozen=True)
+class Config:
+    axes: tuple[AxisConfig, ...]
+    bus: BusConfig = _spec(factory=BusConfig)
+    drives: DriveConfig = _spec(factory=DriveConfig)
+    api: ApiConfig = _spec(factory=ApiConfig)
+    sim: SimConfig = _spec(factory=SimConfig)
+    log_level: Literal["debug", "info", "warning", "error"] = _spec("info")
+    source: str = field(default="<memory>", metadata={"internal": True})
+
+    @property
+    def cycle_period_s(self) -> float:
+        return 1.0 / self.bus.cycle_hz
+
+    def axis(self, name: str) -> AxisConfig:
+        for ax in self.axes:
+            if ax.name == name:
+                return ax
+        raise KeyError(name)
+
+
+def _check_scalar(value: Any, tp: Any, where: str) -> Any:
+    """Check one value against a field type; ints are accepted where floats are."""
+    if typing.get_origin(tp) is Literal:
+        if value not in typing.get_args(tp):
+            allowed = ", ".join(repr(a) for a in typing.get_args(tp))
+            raise ConfigError(f"{where}: {value!r} is not one of {allowed}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: must be finite, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config type {tp!r} at {where}")  # a bug in this module
+
+
+def _key(source: str, prefix: str, name: str) -> str:
+    return f"{source}: {prefix}.{name}" if prefix else f"{source}: {name}"
+
+
+def _build(cls: type, data: Any, source: str, prefix: str = "") -> Any:
+    """Build dataclass ``cls`` from a TOML table; errors name ``source`` and the dotted key."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: {prefix or '<top>'}: expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"{_key(source, prefix, unknown[0])}: unknown key "
+                          f"(known here: {', '.join(sorted(fields))})")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        where = _key(source, prefix, name)
+        dotted = f"{prefix}.{name}" if prefix else name
+        if name not in data:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ConfigError(f"{where}: missing required key")
+            continue
+        tp, value = hints[name], data[name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[name] = _build(tp, value, source, dotted)
+        elif typing.get_origin(tp) is tuple:
+            if not isinstance(value, list):
+                raise ConfigError(f"{where}: expected an array of tables")
+            item_tp = typing.get_args(tp)[0]
+            kwargs[name] = tuple(_build(item_tp, v, source, f"{dotted}[{i}]")
+                                 for i, v in enumerate(value))
+        else:
+            value = _check_scalar(value, tp, where)
+            lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
+            if (lo is not None and value < lo) or (hi is not None and value > hi):
+                raise ConfigError(f"{where}: {value!r} is outside [{lo}, {hi}]")
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _check_consistency(cfg: Config, where: str) -> None:
+    """Cross-field rules that a single field's range cannot express."""
+    if not cfg.axes:
+        raise ConfigError(f"{where}: axes: at least one axis is required")
+    names = [a.name for a in cfg.axes]
+    ids = [a.node_id for a in cfg.axes]
+    for label, values in (("name", names), ("node_id", ids)):
+        dup = {v for v in values if values.count(v) > 1}
+        if dup:
+            raise ConfigError(f"{where}: axes: duplicate {label} {sorted(dup)[0]!r}")
+    if cfg.bus.master_node_id in ids:
+        raise ConfigError(f"{where}: bus.master_node_id: {cfg.bus.master_node_id} is also an axis node id")
+    for i, ax in enumerate(cfg.axes):
+        if ax.min_counts >= ax.max_counts:
+            raise ConfigError(f"{where}: axes[{i}].min_counts: must be below max_counts ({ax.name})")
+    period_ms = 1000.0 / cfg.bus.cycle_hz
+    if cfg.bus.consumer_heartbeat_ms <= 2 * cfg.bus.master_heartbeat_ms:
+        raise ConfigError(f"{where}: bus.consumer_heartbeat_ms: must exceed twice "
+                          f"bus.master_heartbeat_ms ({cfg.bus.master_heartbeat_ms})")
+    if cfg.bus.node_heartbeat_timeout_ms <= cfg.bus.node_heartbeat_ms:
+        raise ConfigError(f"{where}: bus.node_heartbeat_timeout_ms: must exceed bus.node_heartbeat_ms")
+    if cfg.bus.tpdo_wait_us / 1000.0 >= period_ms:
+        raise ConfigError(f"{where}: bus.tpdo_wait_us: must be shorter than the cycle ({period_ms:.3f} ms)")
+
+
+def parse_config(data: dict[str, Any], source: str = "<memory>") -> Config:
+    """Validate a parsed TOML document into a :class:`Config`."""
+    cfg = dataclasses.replace(_build(Config, data, source), source=source)
+    _check_consistency(cfg, source)
+    return cfg
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a TOML file; every problem is a ConfigError naming the file."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return parse_config(data, str(p))
+
+
+def repo_root() -> Path:
+    """The source tree root (config/ lives there in an editable install)."""
+    return Path(__file__).resolve().parent.parent
+
+
+def default_sim_config_path() -> Path:
+    return repo_root() / "config" / "sim.toml"
+
+
+__all__ = ["ApiConfig", "AxisConfig", "BusConfig", "Config", "ConfigError", "DriveConfig",
+           "SimConfig", "load_config", "parse_config", "default_sim_config_path", "repo_root"]

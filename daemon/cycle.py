@@ -1,0 +1,149 @@
+"""The timed control cycle: a dedicated thread on absolute deadlines.
+
+asyncio cannot be the clock (its timers round up to whole milliseconds, so wake-ups are
+~0.7 ms late at p50). This thread sleeps to just before each deadline and spins the rest,
+which is < 1 us late at p50 on an idle core. Deadlines are absolute (t0 + k*T); when the
+body overruns, the missed deadlines are skipped and counted, never burst.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import structlog
+
+log = structlog.get_logger(__name__)
+
+SPIN_MARGIN_S = 0.0012      # sleep until this long before the deadline, then spin
+STATS_WINDOW = 7500         # periods kept for percentiles: 30 s at 250 Hz
+
+
+@dataclass(frozen=True)
+class Tick:
+    index: int          # cycle number since start
+    deadline: float     # the absolute time this cycle was due (time.monotonic)
+    started: float      # when the body started
+    overrun_streak: int  # consecutive overruns just before this cycle
+
+
+@dataclass(frozen=True)
+class CycleStats:
+    rate_hz: float
+    cycles: int
+    overruns: int
+    period_p50_us: float
+    period_p99_us: float
+    period_max_us: float
+    body_p99_us: float
+
+    def as_dict(self) -> dict[str, float | int]:
+        return dict(self.__dict__)
+
+
+class CycleThread:
+    """Runs ``body(tick)`` every ``period_s`` seconds in its own thread until stopped."""
+
+    def __init__(self, period_s: float, body: Callable[[Tick], None], name: str = "cycle",
+                 realtime_priority: int = 0) -> None:
+        self.period_s = period_s
+        self._body = body
+        self._name = name
+        self._rt_priority = realtime_priority
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._periods: deque[float] = deque(maxlen=STATS_WINDOW)
+        self._bodies: deque[float] = deque(maxlen=STATS_WINDOW)
+        self.cycles = 0
+        self.overruns = 0
+        self.consecutive_overruns = 0
+        self.error: BaseException | None = None
+        self._cycle_done = threading.Condition()
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def wait_cycles(self, count: int, timeout: float) -> bool:
+        """Block until ``count`` more cycles completed (for tools and tests, not the cycle)."""
+        with self._cycle_done:
+            goal = self.cycles + count
+            return self._cycle_done.wait_for(lambda: self.cycles >= goal or not self.alive, timeout) \
+                and self.cycles >= goal
+
+    def _try_realtime(self) -> None:
+        if self._rt_priority <= 0:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._rt_priority))
+            log.info("cycle.realtime", priority=self._rt_priority)
+        except (PermissionError, OSError) as exc:
+            log.info("cycle.realtime_unavailable", reason=str(exc))
+
+    def _run(self) -> None:
+        self._try_realtime()
+        period = self.period_s
+        t0 = time.monotonic() + period
+        k = 0
+        last_start: float | None = None
+        while not self._stop.is_set():
+            deadline = t0 + k * period
+            _sleep_until(deadline)
+            started = time.monotonic()
+            if last_start is not None:
+                self._periods.append(started - last_start)
+            last_start = started
+            try:
+                self._body(Tick(k, deadline, started, self.consecutive_overruns))
+            except BaseException as exc:          # the cycle must report, not vanish
+                self.error = exc
+                log.exception("cycle.body_failed")
+                break
+            finished = time.monotonic()
+            self._bodies.append(finished - started)
+            k += 1
+            if finished > t0 + k * period:
+                missed = int((finished - t0) // period) + 1 - k
+                self.overruns += 1
+                self.consecutive_overruns += 1
+                k += missed
+            else:
+                self.consecutive_overruns = 0
+            with self._cycle_done:
+                self.cycles += 1
+                self._cycle_done.notify_all()
+        with self._cycle_done:
+            self._cycle_done.notify_all()
+
+    def stats(self) -> CycleStats:
+        periods = np.fromiter(self._periods, dtype=float) * 1e6 if self._periods else np.zeros(1)
+        bodies = np.fromiter(self._bodies, dtype=float) * 1e6 if self._bodies else np.zeros(1)
+        return CycleStats(
+            rate_hz=1.0 / self.period_s, cycles=self.cycles, overruns=self.overruns,
+            period_p50_us=float(np.percentile(periods, 50)),
+            period_p99_us=float(np.percentile(periods, 99)),
+            period_max_us=float(periods.max()),
+            body_p99_us=float(np.percentile(bodies, 99)))
+
+
+def _sleep_until(deadline: float) -> None:
+    """Hybrid wait: coarse sleep, then spin to the deadline."""
+    remaining = deadline - time.monotonic() - SPIN_MARGIN_S
+    if remaining > 0:
+        time.sleep(remaining)
+    while time.monotonic() < deadline:
+        pass

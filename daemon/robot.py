@@ -1,0 +1,376 @@
+"""The robot state machine and the body of the control cycle.
+
+One :class:`Robot` owns the drive axes. Commands (enable, disable, estop, reset, jog) come
+from other threads and only change requested state under a lock; the cycle thread does
+all bus I/O: SYNC → wait for the TPDOs → checks → controlwords and targets out.
+
+States (CONTRACT.md): ESTOP (latched at boot), DISABLED, ENABLING, ENABLED, FAULT (latched).
+Leaving ESTOP/FAULT needs ``reset`` once the causes are gone, and reset never enables:
+motion always needs a further explicit ``enable``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import can
+import canopen
+import structlog
+
+from daemon.config import AxisConfig, Config
+from daemon.cycle import Tick
+from hal.axes import DriveAxis
+from hal.cia402 import Goal, PpSetpoint, State, decode, describe_statusword, likely_cause
+
+log = structlog.get_logger(__name__)
+
+MODE_PP = 1
+STANDSTILL_CYCLES = 5          # position unchanged this many cycles = standstill
+NMT_OPERATIONAL, NMT_START = 5, 0x01
+
+
+class RobotState(str, enum.Enum):
+    ESTOP = "ESTOP"
+    DISABLED = "DISABLED"
+    ENABLING = "ENABLING"
+    ENABLED = "ENABLED"
+    FAULT = "FAULT"
+
+
+class CommandError(Exception):
+    """A command refused in the present state; nothing was changed."""
+
+
+@dataclass
+class Fault:
+    code: str
+    message: str
+    time: float = field(default_factory=time.time)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"code": self.code, "message": self.message, "time": self.time}
+
+
+class Trapezoid:
+    """Time-optimal move from the present command to a goal within velocity/acceleration limits.
+
+    Sampled once per cycle; the velocity it carries makes a new goal mid-move blend smoothly.
+    """
+
+    def __init__(self, position: float, vmax: float, amax: float) -> None:
+        self.position = position
+        self.velocity = 0.0
+        self.goal = position
+        self.vmax, self.amax = vmax, amax
+
+    def step(self, dt: float) -> float:
+        error = self.goal - self.position
+        if error == 0.0 and self.velocity == 0.0:
+            return self.position
+        v_stop = math.sqrt(2.0 * self.amax * abs(error))
+        v_want = math.copysign(min(self.vmax, v_stop, abs(error) / dt), error)
+        dv = max(-self.amax * dt, min(self.amax * dt, v_want - self.velocity))
+        self.velocity += dv
+        self.position += self.velocity * dt
+        if (self.goal - self.position) * error <= 0.0:
+            self.position, self.velocity = self.goal, 0.0
+        return self.position
+
+    def hold(self, position: float) -> None:
+        self.position = self.goal = position
+        self.velocity = 0.0
+
+    @property
+    def moving(self) -> bool:
+        return self.position != self.goal or self.velocity != 0.0
+
+
+class AxisRuntime:
+    """Per-axis cycle state kept by the robot (the drive's view lives in DriveAxis)."""
+
+    def __init__(self, drive: DriveAxis, cfg: AxisConfig) -> None:
+        self.drive = drive
+        self.cfg = cfg
+        c = cfg.counts_per_unit
+        self.profile = Trapezoid(float(drive.position), cfg.max_velocity * c,
+                                 cfg.max_acceleration * c)
+        self.pp = PpSetpoint()
+        self.seen_tpdos = drive.tpdo_count
+        self.stale_cycles = 0
+        self.still_cycles = 0
+        self.last_position = drive.position
+        self.target = drive.position
+
+
+class Robot:
+    """State machine + cycle body for all axes."""
+
+    def __init__(self, config: Config, network: canopen.Network, drives: list[DriveAxis],
+                 on_change: Callable[[], None] | None = None,
+                 on_healthy_cycle: Callable[[], None] | None = None) -> None:
+        self.config = config
+        self.network = network
+        self.axes = [AxisRuntime(d, d.cfg) for d in drives]
+        self._by_name = {a.cfg.name: a for a in self.axes}
+        self._lock = threading.Lock()
+        self.state = RobotState.ESTOP
+        self.faults: list[Fault] = [Fault("estop", "e-stop latched at boot: reset to continue")]
+        self._reset_requested = False
+        self._enable_deadline = 0.0
+        self._rx_event = threading.Event()
+        self._on_change = on_change or (lambda: None)
+        self._on_healthy_cycle = on_healthy_cycle or (lambda: None)
+        self._heartbeat_every = max(1, round(config.bus.master_heartbeat_ms / 1000.0
+                                             * config.bus.cycle_hz))
+        self._master_hb_id = 0x700 + config.bus.master_node_id
+        self._last_rx_time = time.monotonic()
+        self.reset_blockers: list[str] = []
+        for axis in self.axes:
+            axis.drive.on_tpdo = self._tpdo_arrived
+        self._expected: dict[int, int] = {}
+
+    # ----------------------------------------------------------------------- commands
+    def enable(self) -> None:
+        with self._lock:
+            if self.state in (RobotState.ESTOP, RobotState.FAULT):
+                raise CommandError(f"cannot enable in {self.state.value}: reset first "
+                                   f"({self._cause_text()})")
+            if self.state in (RobotState.ENABLED, RobotState.ENABLING):
+                return
+            self._set_state(RobotState.ENABLING)
+            self._enable_deadline = time.monotonic() + self.config.drives.enable_timeout_s
+
+    def disable(self) -> None:
+        with self._lock:
+            if self.state in (RobotState.ENABLED, RobotState.ENABLING):
+                self._set_state(RobotState.DISABLED)
+
+    def estop(self, reason: str) -> None:
+        """Latch ESTOP; the next cycle sends quick stop to every axis."""
+        with self._lock:
+            if self.state is not RobotState.ESTOP:
+                self.faults.append(Fault("estop", reason))
+                self._set_state(RobotState.ESTOP)
+                log.warning("robot.estop", reason=reason)
+
+    def fault(self, code: str, message: str) -> None:
+        with self._lock:
+            self._fault_locked(code, message)
+
+    def _fault_locked(self, code: str, message: str) -> None:
+        if any(f.code == code and f.message == message for f in self.faults):
+            return
+        self.faults.append(Fault(code, message))
+        log.error("robot.fault", code=code, message=message)
+        if self.state is not RobotState.ESTOP:
+            self._set_state(RobotState.FAULT)
+        else:
+            self._on_change()
+
+    def request_reset(self) -> None:
+        """Ask the cycle to clear the latch; see :meth:`reset_outcome` for the answer."""
+        with self._lock:
+            if self.state not in (RobotState.ESTOP, RobotState.FAULT):
+                return
+            self._reset_requested = True
+            for axis in self.axes:
+                if axis.drive.driver.last_state is State.FAULT:
+                    axis.drive.driver.request_fault_reset()
+                if axis.drive.nmt_state not in (None, NMT_OPERATIONAL):
+                    self.network.send_message(0, [NMT_START, axis.drive.node_id])
+
+    def cancel_reset(self) -> None:
+        with self._lock:
+            self._reset_requested = False
+
+    @property
+    def reset_pending(self) -> bool:
+        return self._reset_requested
+
+    def jog(self, name: str, counts: int) -> dict[str, Any]:
+        with self._lock:
+            if self.state is not RobotState.ENABLED:
+                raise CommandError(f"jog needs ENABLED, state is {self.state.value}")
+            axis = self._by_name.get(name)
+            if axis is None:
+                raise KeyError(name)
+            start = axis.profile.goal
+            goal = start + counts
+            lo, hi = axis.cfg.min_counts, axis.cfg.max_counts
+            if not lo <= goal <= hi:
+                raise CommandError(f"jog of {name} to {goal:.0f} counts leaves the soft limits "
+                                   f"[{lo}, {hi}]")
+            axis.profile.goal = goal
+            if axis.drive.mode == MODE_PP:
+                axis.pp.request(int(goal))
+            return {"axis": name, "from_counts": int(start), "to_counts": int(goal)}
+
+    def axis_moving(self, name: str) -> bool:
+        axis = self._by_name[name]
+        if abs(axis.drive.position - axis.profile.goal) > 1:
+            return True
+        return axis.drive.mode != MODE_PP and axis.profile.moving
+
+    # ----------------------------------------------------------------------- helpers
+    def _set_state(self, state: RobotState) -> None:
+        if state is not self.state:
+            log.info("robot.state", old=self.state.value, new=state.value)
+            self.state = state
+            self._on_change()
+
+    def _cause_text(self) -> str:
+        return "; ".join(f.message for f in self.faults[-3:]) or "no recorded cause"
+
+    def _tpdo_arrived(self, drive: DriveAxis) -> None:
+        """Notifier thread: signal the cycle once every axis has reported for this SYNC."""
+        expected = self._expected
+        if expected and all(a.drive.tpdo_count >= expected[a.drive.node_id] for a in self.axes):
+            self._rx_event.set()
+
+    # ----------------------------------------------------------------------- the cycle
+    def cycle(self, tick: Tick) -> None:
+        """One control cycle. Runs in the cycle thread only."""
+        self._expected = {a.drive.node_id: a.drive.tpdo_count + 1 for a in self.axes}
+        self._rx_event.clear()
+        try:
+            self.network.sync.transmit()
+            self._rx_event.wait(self.config.bus.tpdo_wait_us / 1e6)
+            now = time.monotonic()
+            with self._lock:
+                self._check_inputs(now)
+                self._advance_state(now)
+                goal = self._axis_goal()
+                dt = 1.0 / self.config.bus.cycle_hz
+                for axis in self.axes:
+                    self._command_axis(axis, goal, dt)
+            if tick.index % self._heartbeat_every == 0:
+                self.network.send_message(self._master_hb_id, [0x05])   # our own heartbeat
+        except (can.CanError, OSError) as exc:
+            # The bus is gone (adapter unplugged, hub closed): latch, keep cycling, retry.
+            self.fault("bus_error", f"CAN bus error: {exc}")
+            return
+        if now - self._last_rx_time < 1.0 and tick.overrun_streak < 3:
+            self._on_healthy_cycle()        # feeds the systemd watchdog
+
+    def _check_inputs(self, now: float) -> None:
+        bus = self.config.bus
+        any_fresh = False
+        for axis in self.axes:
+            d = axis.drive
+            if d.tpdo_count > axis.seen_tpdos:
+                axis.seen_tpdos = d.tpdo_count
+                axis.stale_cycles = 0
+                any_fresh = True
+            else:
+                axis.stale_cycles += 1
+                if axis.stale_cycles == bus.stale_cycles_fault:
+                    self._fault_locked("pdo_timeout", f"node {d.node_id} ({d.cfg.name}): no TPDO "
+                                       f"for {axis.stale_cycles} cycles")
+            age = d.heartbeat_age(now)
+            if age is not None and age * 1000.0 > bus.node_heartbeat_timeout_ms:
+                self._fault_locked("node_silent", f"node {d.node_id} ({d.cfg.name}): no heartbeat "
+                                   f"for more than {bus.node_heartbeat_timeout_ms} ms")
+            if decode(d.statusword) in (State.FAULT, State.FAULT_REACTION_ACTIVE) \
+                    and not d.driver.resetting:
+                emcy = d.last_emcy.text if d.last_emcy else "no EMCY received"
+                self._fault_locked("drive_fault", f"node {d.node_id} ({d.cfg.name}): drive fault: "
+                                   f"{emcy}")
+            moved = abs(d.position - axis.last_position) > 1
+            axis.still_cycles = 0 if moved else axis.still_cycles + 1
+            axis.last_position = d.position
+        if any_fresh:
+            self._last_rx_time = now
+
+    def _causes_gone(self, now: float) -> list[str]:
+        bus = self.config.bus
+        causes = []
+        for axis in self.axes:
+            d = axis.drive
+            age = d.heartbeat_age(now)
+            if age is None or age * 1000.0 > bus.node_heartbeat_timeout_ms:
+                causes.append(f"node {d.node_id} ({d.cfg.name}) is silent")
+            elif decode(d.statusword) in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+                causes.append(f"node {d.node_id} ({d.cfg.name}) is still in FAULT")
+            elif axis.stale_cycles > 0:
+                causes.append(f"node {d.node_id} ({d.cfg.name}) sends no TPDO")
+        return causes
+
+    def _advance_state(self, now: float) -> None:
+        if self._reset_requested:
+            causes = self._causes_gone(now)
+            if not causes and not any(a.drive.driver.resetting for a in self.axes):
+                self._reset_requested = False
+                self.faults.clear()
+                self._set_state(RobotState.DISABLED)
+            self.reset_blockers = causes
+        if self.state is RobotState.ENABLING:
+            if all(a.drive.driver.at_goal(Goal.ENABLED) for a in self.axes):
+                self._set_state(RobotState.ENABLED)
+            elif now > self._enable_deadline:
+                self._fault_locked("enable_timeout", self._enable_failure_text())
+
+    def _enable_failure_text(self) -> str:
+        parts = []
+        for axis in self.axes:
+            d = axis.drive
+            if d.driver.at_goal(Goal.ENABLED):
+                continue
+            emcy = d.last_emcy.text if d.last_emcy else "none"
+            parts.append(f"node {d.node_id} ({d.cfg.name}) stuck: statusword "
+                         f"{describe_statusword(d.statusword)}; last EMCY: {emcy}; likely cause: "
+                         f"{likely_cause(Goal.ENABLED, d.statusword)}")
+        return "enable timed out: " + " | ".join(parts)
+
+    def _axis_goal(self) -> Goal:
+        if self.state in (RobotState.ENABLED, RobotState.ENABLING):
+            return Goal.ENABLED
+        if self.state is RobotState.DISABLED:
+            return Goal.DISABLED
+        return Goal.QUICK_STOP
+
+    def _command_axis(self, axis: AxisRuntime, goal: Goal, dt: float) -> None:
+        d = axis.drive
+        if goal is Goal.QUICK_STOP and axis.still_cycles >= STANDSTILL_CYCLES \
+                and d.driver.last_state is not State.OPERATION_ENABLED:
+            goal = Goal.DISABLED            # stopped: take the torque off once at standstill
+        d.driver.goal = goal
+        result = d.driver.step(d.statusword)
+        cw = result.controlword
+        if result.state is State.OPERATION_ENABLED and goal is Goal.ENABLED:
+            if d.mode == MODE_PP:
+                cw |= axis.pp.bits(d.statusword)
+                axis.target = axis.pp.target
+            else:
+                axis.target = int(round(axis.profile.step(dt)))
+        else:
+            axis.profile.hold(float(d.position))   # bumpless: enable holds the measured position
+            axis.pp.target = d.position
+            axis.target = d.position
+        d.target = axis.target
+        d.send(cw, axis.target)
+
+    # ----------------------------------------------------------------------- status
+    def snapshot(self) -> dict[str, Any]:
+        now = time.monotonic()
+        with self._lock:
+            axes = []
+            for axis in self.axes:
+                d = axis.drive
+                age = d.heartbeat_age(now)
+                axes.append({
+                    "name": d.cfg.name, "node_id": d.node_id,
+                    "cia402_state": d.driver.last_state.value if d.driver.last_state else None,
+                    "position_counts": d.position, "target_counts": axis.target,
+                    "statusword": d.statusword, "nmt_state": d.nmt_state,
+                    "heartbeat_age_ms": None if age is None else round(age * 1000.0, 1),
+                    "last_emcy": None if d.last_emcy is None else {
+                        "code": d.last_emcy.code, "text": d.last_emcy.text,
+                        "time": d.last_emcy.time},
+                })
+            return {"state": self.state.value, "axes": axes,
+                    "faults": [f.as_dict() for f in self.faults]}

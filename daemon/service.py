@@ -1,0 +1,299 @@
+"""Daemon lifecycle: bus, bring-up, the cycle thread, the API, systemd, shutdown.
+
+Safe boot: the daemon always starts latched in ESTOP with the drives disabled and never
+resumes motion by itself; motion needs ``reset`` and then ``enable``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import gc
+import signal
+import sys
+import time
+from typing import Any
+
+import canopen
+import structlog
+
+from daemon.api import ApiServer, RpcError, app_error, invalid_params, require
+from daemon.config import Config
+from daemon.cycle import CycleThread
+from daemon.notify import SystemdNotifier
+from daemon.robot import CommandError, Robot, RobotState
+from daemon.simlink import SimLink
+from hal.axes import DriveAxis, bring_up
+from hal.bus import bus_kwargs
+
+log = structlog.get_logger(__name__)
+
+ERR_STATE = -32001        # refused in the present state
+ERR_LIMIT = -32002        # a limit would be violated
+ERR_RESET = -32003        # latch cannot be cleared yet
+ERR_NOT_SIM = -32004      # sim.* outside sim mode
+ERR_TIMEOUT = -32005      # the robot did not get there in time
+SWITCH_INTERVAL_S = 0.0005  # GIL hand-over: keeps the cycle thread's wake-ups on time
+
+
+class Daemon:
+    """Everything ``desectd`` runs; ``run`` returns the exit code."""
+
+    def __init__(self, config: Config, api_socket: str, sim: SimLink | None = None,
+                 notifier: SystemdNotifier | None = None) -> None:
+        self.config = config
+        self.sim = sim
+        self.notifier = notifier or SystemdNotifier()
+        self.api = ApiServer(api_socket, config.api.max_request_bytes)
+        self.network = canopen.Network()
+        self.network.NOTIFIER_SHUTDOWN_TIMEOUT = 1.0
+        self.robot: Robot | None = None
+        self.cycle: CycleThread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._change: asyncio.Future[None] | None = None
+        self._stop = asyncio.Event()
+        self._subscribers: set[Any] = set()
+        self._last_watchdog = 0.0
+        self.started_at = time.monotonic()
+
+    # ----------------------------------------------------------------------- lifecycle
+    async def start(self) -> None:
+        """Connect, bring the drives up, start the cycle and the API."""
+        self._loop = asyncio.get_running_loop()
+        self._change = self._loop.create_future()
+        port = self.sim.endpoint["can_endpoint"]["port"] if self.sim else None
+        kwargs = bus_kwargs(self.config.bus, port)
+        self.network.connect(**kwargs)
+        drives = [DriveAxis(self.network, a, self.config.drives, self.config.bus,
+                            self.config.cycle_period_s) for a in self.config.axes]
+        t0 = time.monotonic()
+        reports = await asyncio.to_thread(bring_up, self.network, drives)
+        log.info("drives.configured", seconds=round(time.monotonic() - t0, 3),
+                 nodes=[{"node": r.node_id, "mode": r.mode, **r.identity} for r in reports])
+        self.robot = Robot(self.config, self.network, drives, on_change=self._signal_change,
+                           on_healthy_cycle=self._feed_watchdog)
+        self.cycle = CycleThread(self.config.cycle_period_s, self.robot.cycle)
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        gc.collect()
+        gc.freeze()                  # start-up objects never reach a gen-2 pause again
+        self.cycle.start()
+        if not await asyncio.to_thread(self.cycle.wait_cycles, 3, 2.0):
+            raise RuntimeError("the control cycle did not start")
+        self._register_api()
+        await self.api.start()
+        self.notifier.ready(f"{self.robot.state.value}: {len(drives)} drives up, motion disabled")
+        log.info("desectd.ready", socket=self.api.path, state=self.robot.state.value)
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self._stop.set)
+        try:
+            await self.start()
+        except Exception as exc:
+            log.error("desectd.start_failed", error=str(exc))
+            await self.shutdown()
+            return 1
+        pusher = asyncio.create_task(self._push_changes())
+        await self._stop.wait()
+        pusher.cancel()
+        await self.shutdown()
+        return 0
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    async def shutdown(self) -> None:
+        """Stop motion and disable the axes, then close everything. Safe to call twice."""
+        self.notifier.stopping()
+        if self.robot is not None and self.cycle is not None and self.cycle.alive:
+            self.robot.disable()
+            self.robot.estop("daemon stopping")
+            await self._wait(lambda: self._all_disabled(), 1.0)
+            self.cycle.stop()
+        await self.api.stop()
+        if self.network.bus is not None:
+            self.network.disconnect()
+        if self.sim is not None:
+            await self.sim.close()
+        log.info("desectd.stopped")
+
+    def _all_disabled(self) -> bool:
+        assert self.robot is not None
+        return all(a["cia402_state"] in ("SWITCH ON DISABLED", "NOT READY TO SWITCH ON", "FAULT")
+                   for a in self.robot.snapshot()["axes"])
+
+    # ----------------------------------------------------------------------- threads → loop
+    def _signal_change(self) -> None:
+        """Called from the cycle/API threads; wakes waiters and subscribers in the loop."""
+        if self._loop is not None and not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(self._broadcast_change)
+            state = self.robot.state.value if self.robot else "?"
+            self.notifier.status(f"state {state}")
+
+    def _broadcast_change(self) -> None:
+        """Resolve the present change future and arm a new one: every waiter wakes."""
+        assert self._loop is not None and self._change is not None
+        done, self._change = self._change, self._loop.create_future()
+        done.set_result(None)
+
+    async def _next_change(self, timeout: float) -> None:
+        assert self._change is not None
+        try:
+            await asyncio.wait_for(asyncio.shield(self._change), timeout)
+        except asyncio.TimeoutError:
+            pass
+
+    def _feed_watchdog(self) -> None:
+        interval = self.notifier.watchdog_interval_s
+        now = time.monotonic()
+        if interval is not None and now - self._last_watchdog >= interval / 2:
+            self._last_watchdog = now
+            self.notifier.watchdog()
+
+    async def _wait(self, predicate: Any, timeout: float) -> bool:
+        """Wait for ``predicate()`` re-checked on every state change and every cycle period."""
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            await self._next_change(min(left, self.config.cycle_period_s * 2))
+        return True
+
+    async def _push_changes(self) -> None:
+        """Push the status fields that changed to every subscriber (Klipper-style)."""
+        last: dict[str, Any] = {}
+        while True:
+            await self._next_change(1.0)
+            if not self._subscribers:
+                continue
+            now = self._status()
+            diff = {k: v for k, v in now.items() if k != "loop" and last.get(k) != v}
+            last = now
+            if diff:
+                for conn in list(self._subscribers):
+                    if not conn.notify("status", diff):
+                        self._subscribers.discard(conn)
+            await asyncio.sleep(0.02)        # coalesce bursts: at most 50 pushes/s
+
+    # ----------------------------------------------------------------------- API
+    def _register_api(self) -> None:
+        api = self.api
+        api.register("status", self._api_status)
+        api.register("enable", self._api_enable)
+        api.register("disable", self._api_disable)
+        api.register("estop", self._api_estop)
+        api.register("reset", self._api_reset)
+        api.register("jog", self._api_jog)
+        api.register("subscribe", self._api_subscribe, pass_connection=True)
+        api.register("sim.fault", self._api_sim_fault)
+        api.register("sim.clear", self._api_sim_clear)
+
+    def _status(self) -> dict[str, Any]:
+        assert self.robot is not None and self.cycle is not None
+        snap = self.robot.snapshot()
+        stats = self.cycle.stats()
+        status: dict[str, Any] = {
+            **snap,
+            "tracker": {"valid": False, "pose": None, "frame": "task"},
+            "controller": {"active": None},
+            "loop": {"rate_hz": stats.rate_hz, "cycles": stats.cycles,
+                     "overruns": stats.overruns, "period_p50_us": round(stats.period_p50_us, 1),
+                     "period_p99_us": round(stats.period_p99_us, 1),
+                     "period_max_us": round(stats.period_max_us, 1),
+                     "body_p99_us": round(stats.body_p99_us, 1)},
+            "telemetry": {"recording": None, "live_url": None},
+            "api": {"clients": self.api.connections},
+            "uptime_s": round(time.monotonic() - self.started_at, 3),
+        }
+        if self.sim is not None:
+            status["sim"] = {**self.sim.endpoint, "true_tip_pose": None}
+        return status
+
+    async def _api_status(self, params: Any) -> dict[str, Any]:
+        return self._status()
+
+    def _robot(self) -> Robot:
+        assert self.robot is not None
+        return self.robot
+
+    async def _api_enable(self, params: Any) -> dict[str, Any]:
+        robot = self._robot()
+        try:
+            robot.enable()
+        except CommandError as exc:
+            raise app_error(ERR_STATE, str(exc)) from None
+        await self._wait(lambda: robot.state is not RobotState.ENABLING,
+                         self.config.drives.enable_timeout_s + 0.5)
+        if robot.state is not RobotState.ENABLED:
+            faults = robot.snapshot()["faults"]
+            raise app_error(ERR_STATE, f"enable failed, state {robot.state.value}: "
+                            + "; ".join(f["message"] for f in faults[-2:]))
+        return {"state": robot.state.value}
+
+    async def _api_disable(self, params: Any) -> dict[str, Any]:
+        self._robot().disable()
+        await self._wait(self._all_disabled, 1.0)
+        return {"state": self._robot().state.value}
+
+    async def _api_estop(self, params: Any) -> dict[str, Any]:
+        self._robot().estop("API estop")
+        return {"state": self._robot().state.value}
+
+    async def _api_reset(self, params: Any) -> dict[str, Any]:
+        robot = self._robot()
+        if robot.state not in (RobotState.ESTOP, RobotState.FAULT):
+            return {"state": robot.state.value}
+        robot.request_reset()
+        await self._wait(lambda: not robot.reset_pending, 1.0)
+        if robot.reset_pending:
+            robot.cancel_reset()
+            raise app_error(ERR_RESET, "cannot reset yet: " + "; ".join(robot.reset_blockers))
+        return {"state": robot.state.value}
+
+    async def _api_jog(self, params: Any) -> dict[str, Any]:
+        robot = self._robot()
+        axis = require(params, "axis", (str, int))
+        counts = require(params, "counts", int)
+        wait = require(params, "wait", bool, default=False)
+        name = self._axis_name(axis)
+        try:
+            result = robot.jog(name, counts)
+        except CommandError as exc:
+            code = ERR_LIMIT if "limit" in str(exc) else ERR_STATE
+            raise app_error(code, str(exc)) from None
+        if wait:
+            ax = self.config.axis(name)
+            timeout = abs(counts) / (ax.max_velocity * ax.counts_per_unit) + 2.0
+            if not await self._wait(lambda: not robot.axis_moving(name), timeout):
+                raise app_error(ERR_TIMEOUT, f"{name} did not reach {result['to_counts']}")
+        return result
+
+    def _axis_name(self, axis: str | int) -> str:
+        for ax in self.config.axes:
+            if axis in (ax.name, ax.node_id):
+                return ax.name
+        known = ", ".join(a.name for a in self.config.axes)
+        raise invalid_params(f"unknown axis {axis!r} (known: {known}, or a node id)")
+
+    async def _api_subscribe(self, params: Any, conn: Any) -> dict[str, Any]:
+        self._subscribers.add(conn)
+        conn.closed.add_done_callback(lambda _f: self._subscribers.discard(conn))
+        return self._status()
+
+    async def _api_sim_fault(self, params: Any) -> dict[str, Any]:
+        if self.sim is None:
+            raise app_error(ERR_NOT_SIM, "sim.fault is only available in sim mode")
+        kind = require(params, "kind", str)
+        rest = {k: v for k, v in params.items() if k != "kind"}
+        try:
+            return await self.sim.fault(kind, rest)
+        except RpcError:
+            raise
+        except ValueError as exc:
+            raise invalid_params(str(exc)) from None
+
+    async def _api_sim_clear(self, params: Any) -> dict[str, Any]:
+        if self.sim is None:
+            raise app_error(ERR_NOT_SIM, "sim.clear is only available in sim mode")
+        return await self.sim.clear()

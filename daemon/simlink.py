@@ -1,0 +1,121 @@
+"""The daemon's link to the simulator in sim mode: start ``desect-sim``, forward ``sim.*``.
+
+Two implementations of one small interface: :class:`SimProcess` runs ``desect-sim`` as its
+own process and talks to its control socket; :class:`LocalSim` wraps an in-process
+:class:`~hal.sim.simulator.Simulator` for tests.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+import os
+import subprocess
+import sys
+from typing import Any, Protocol
+
+import structlog
+
+from daemon.api import RpcError, invalid_params
+
+log = structlog.get_logger(__name__)
+
+# After the daemon dies the simulator lingers this long, so the drives can be seen to stop
+# by themselves (SIGKILL test), then exits instead of leaking.
+ORPHAN_EXIT_S = 10.0
+
+
+class SimLink(Protocol):
+    endpoint: dict[str, Any]
+
+    async def fault(self, kind: str, params: dict[str, Any]) -> dict[str, Any]: ...
+
+    async def clear(self) -> dict[str, Any]: ...
+
+    async def close(self) -> None: ...
+
+
+class SimProcess:
+    """``desect-sim`` as a child process; its ready line tells the CAN endpoint."""
+
+    def __init__(self, proc: subprocess.Popen[bytes], ready: dict[str, Any]) -> None:
+        self._proc = proc
+        self.endpoint = {"can_endpoint": ready["can_endpoint"],
+                         "tracker_port": ready.get("tracker_port")}
+        self._control = ready["control_socket"]
+        self._ids = itertools.count(1)
+
+    @classmethod
+    async def start(cls, config_path: str, timeout_s: float) -> SimProcess:
+        read_fd, write_fd = os.pipe()
+        cmd = [sys.executable, "-m", "hal.sim", "--config", config_path,
+               "--ready-fd", str(write_fd), "--orphan-exit-s", str(ORPHAN_EXIT_S)]
+        # Its own session: a signal to the daemon's process group must not kill the drives'
+        # simulator before the daemon has stopped and disabled them.
+        proc = subprocess.Popen(cmd, pass_fds=(write_fd,), stdin=subprocess.DEVNULL,
+                                start_new_session=True)
+        os.close(write_fd)
+        try:
+            line = await asyncio.wait_for(asyncio.to_thread(_read_line, read_fd), timeout_s)
+        except (asyncio.TimeoutError, OSError):
+            proc.terminate()
+            raise RuntimeError(f"desect-sim gave no ready line within {timeout_s} s") from None
+        if not line:
+            raise RuntimeError(f"desect-sim exited with {proc.wait()} before it was ready")
+        ready = json.loads(line)
+        log.info("sim.process_ready", pid=proc.pid, **ready["can_endpoint"])
+        return cls(proc, ready)
+
+    async def _call(self, method: str, params: dict[str, Any] | None = None) -> Any:
+        reader, writer = await asyncio.open_unix_connection(self._control)
+        try:
+            request = {"jsonrpc": "2.0", "id": next(self._ids), "method": method, "params": params}
+            writer.write(json.dumps(request).encode() + b"\n")
+            await writer.drain()
+            reply = json.loads(await reader.readline())
+        finally:
+            writer.close()
+        if "error" in reply:
+            raise RpcError(reply["error"]["code"], reply["error"]["message"])
+        return reply["result"]
+
+    async def fault(self, kind: str, params: dict[str, Any]) -> dict[str, Any]:
+        return await self._call("sim.fault", {"kind": kind, **params})
+
+    async def clear(self) -> dict[str, Any]:
+        return await self._call("sim.clear")
+
+    async def close(self) -> None:
+        if self._proc.poll() is None:
+            self._proc.terminate()
+            try:
+                await asyncio.to_thread(self._proc.wait, 5.0)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+
+
+def _read_line(fd: int) -> str:
+    with os.fdopen(fd, "r") as f:
+        return f.readline()
+
+
+class LocalSim:
+    """An in-process simulator behind the same interface (tests)."""
+
+    def __init__(self, simulator: Any, endpoint: dict[str, Any]) -> None:
+        self._sim = simulator
+        self.endpoint = endpoint
+
+    async def fault(self, kind: str, params: dict[str, Any]) -> dict[str, Any]:
+        try:
+            return self._sim.inject(kind, params)
+        except ValueError as exc:
+            raise invalid_params(str(exc)) from None
+
+    async def clear(self) -> dict[str, Any]:
+        self._sim.clear()
+        return {"cleared": True}
+
+    async def close(self) -> None:
+        return None

@@ -1,0 +1,138 @@
+"""``desect-sim``: the simulator as its own process, so a daemon can use it like hardware.
+
+It runs the loopback socketcand hub, the simulated drives on it, and a JSON-RPC control
+socket (``sim.fault``, ``sim.clear``, ``sim.info``). When ready it writes one JSON line with
+its endpoints to stdout, or to the file descriptor given by ``--ready-fd``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import sys
+import tempfile
+from typing import Any
+
+import structlog
+
+from daemon.api import ApiServer, invalid_params, require
+from daemon.config import ConfigError, default_sim_config_path, load_config
+from daemon.logs import configure_logging
+from hal.sim.hub import CanHub
+from hal.sim.simulator import HubTransport, Simulator
+
+log = structlog.get_logger("desect-sim")
+
+
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="desect-sim", description=__doc__.splitlines()[0])
+    p.add_argument("--config", default=str(default_sim_config_path()),
+                   help="daemon config whose axes are simulated (default: config/sim.toml)")
+    p.add_argument("--port", type=int, default=0, help="hub TCP port on 127.0.0.1 (0 = any)")
+    p.add_argument("--control-socket", default=None, help="Unix socket for sim.fault etc.")
+    p.add_argument("--ready-fd", type=int, default=None,
+                   help="write the ready line to this inherited fd instead of stdout")
+    p.add_argument("--orphan-exit-s", type=float, default=None,
+                   help="exit this long after the parent process died (used by desectd --sim)")
+    return p.parse_args(argv)
+
+
+class SimService:
+    """Hub + drives + control socket, started and stopped together."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.config = load_config(args.config)
+        self.hub = CanHub(port=args.port, bitrate=self.config.bus.bitrate)
+        self.control_path = args.control_socket or os.path.join(
+            tempfile.mkdtemp(prefix="desect-sim-"), "control.sock")
+        self.api = ApiServer(self.control_path)
+        self.sim: Simulator | None = None
+
+    async def start(self) -> dict[str, Any]:
+        await self.hub.start()
+        channel = self.config.bus.channel
+        self.sim = Simulator(self.config, HubTransport(self.hub, channel, self.config.sim.seed))
+        self.sim.start()
+        self.api.register("sim.fault", self._fault)
+        self.api.register("sim.clear", self._clear)
+        self.api.register("sim.info", self._info)
+        await self.api.start()
+        return {"event": "sim.ready", "pid": os.getpid(),
+                "can_endpoint": {"host": "127.0.0.1", "port": self.hub.port, "channel": channel},
+                "control_socket": self.control_path, "tracker_port": None}
+
+    async def stop(self) -> None:
+        await self.api.stop()
+        if self.sim is not None:
+            await asyncio.to_thread(self.sim.stop)
+        await self.hub.stop()
+
+    async def _fault(self, params: Any) -> dict[str, Any]:
+        kind = require(params, "kind", str)
+        rest = {k: v for k, v in params.items() if k != "kind"}
+        assert self.sim is not None
+        try:
+            return self.sim.inject(kind, rest)
+        except ValueError as exc:
+            raise invalid_params(str(exc)) from None
+
+    async def _clear(self, params: Any) -> dict[str, Any]:
+        assert self.sim is not None
+        self.sim.clear()
+        return {"cleared": True}
+
+    async def _info(self, params: Any) -> dict[str, Any]:
+        assert self.sim is not None
+        return {**self.sim.info(), "bus": self.hub.stats(self.config.bus.channel)}
+
+
+async def _watch_parent(parent: int, grace_s: float, stop: asyncio.Event) -> None:
+    """Outlive a killed daemon long enough to show the drives stopping, then go."""
+    while os.getppid() == parent:
+        await asyncio.sleep(0.5)
+    log.warning("sim.parent_gone", exit_in_s=grace_s)
+    await asyncio.sleep(grace_s)
+    stop.set()
+
+
+async def _main(args: argparse.Namespace) -> int:
+    service = SimService(args)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    ready = await service.start()
+    line = json.dumps(ready) + "\n"
+    if args.ready_fd is not None:
+        with os.fdopen(args.ready_fd, "w") as f:
+            f.write(line)
+    else:
+        sys.stdout.write(line)
+        sys.stdout.flush()
+    watcher = None
+    if args.orphan_exit_s is not None:
+        watcher = asyncio.create_task(_watch_parent(os.getppid(), args.orphan_exit_s, stop))
+    await stop.wait()
+    if watcher is not None:
+        watcher.cancel()
+    await service.stop()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse_args(argv)
+    configure_logging("info")
+    sys.setswitchinterval(0.0005)    # the hub, the bus reader and the drive clock share the GIL
+    try:
+        return asyncio.run(_main(args))
+    except ConfigError as exc:
+        print(f"desect-sim: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Quick start 1: install, start desectd on the bundled simulator, show it working.
+# The daemon keeps running until Ctrl-C; talk to it from another shell with
+#   .venv/bin/desectctl --socket /tmp/desectd-quickstart/desectd.sock status
+source "$(dirname "$0")/env.sh"
+run=/tmp/desectd-quickstart
+mkdir -p "$run"
+sock="$run/desectd.sock"
+desectd --sim --api-socket "$sock" >"$run/desectd.log" 2>&1 &
+pid=$!
+trap 'kill -TERM $pid 2>/dev/null; wait $pid 2>/dev/null; echo "desectd stopped"' EXIT
+for _ in $(seq 1 60); do
+  desectctl --socket "$sock" status >/dev/null 2>&1 && break
+  kill -0 $pid 2>/dev/null || { echo "desectd exited:"; tail -n 20 "$run/desectd.log"; exit 1; }
+  sleep 0.5
+done
+show() { echo "\$ desectctl $*"; desectctl --socket "$sock" "$@"; }
+summary() {
+  desectctl --socket "$sock" status | python -c '
+import json, sys
+s = json.load(sys.stdin)
+print(f"state {s[\"state\"]}, {s[\"loop\"][\"rate_hz\"]:.0f} Hz, {s[\"loop\"][\"cycles\"]} cycles, period p99 {s[\"loop\"][\"period_p99_us\"]:.0f} us")
+for a in s["axes"]:
+    print(f"  {a[\"name\"]:<12} node {a[\"node_id\"]}  {a[\"cia402_state\"]:<18} {a[\"position_counts\"]:>8} counts")'
+}
+echo "desectd --sim is up (pid $pid, log $run/desectd.log). It boots latched in ESTOP:"
+summary
+show reset
+show enable
+show jog '{"axis": "prox_0", "counts": 22528, "wait": true}'
+summary
+echo
+echo "desectd keeps running; try: desectctl --socket $sock status   (Ctrl-C here stops it)"
+wait $pid
