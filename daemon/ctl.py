@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from typing import Any, NoReturn
 
 from daemon.api import default_socket_path
+from daemon.client import LineReader
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -40,34 +41,6 @@ class _Parser(argparse.ArgumentParser):
 
 class _CallFailed(Exception):
     """The request was sent but no usable response arrived."""
-
-
-class _LineReader:
-    """Newline-framed reads with an overall deadline (None waits forever)."""
-
-    def __init__(self, sock: socket.socket) -> None:
-        self._sock = sock
-        self._buf = bytearray()
-
-    def readline(self, deadline: float | None) -> bytes | None:
-        """One line without its newline, or None at end of stream."""
-        searched = 0
-        while (end := self._buf.find(b"\n", searched)) < 0:
-            searched = len(self._buf)
-            if deadline is None:
-                self._sock.settimeout(None)
-            else:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise TimeoutError
-                self._sock.settimeout(remaining)
-            chunk = self._sock.recv(65536)
-            if not chunk:
-                return None
-            self._buf += chunk
-        line = bytes(self._buf[:end])
-        del self._buf[: end + 1]
-        return line
 
 
 def _positive_float(text: str) -> float:
@@ -128,7 +101,7 @@ def _parse_line(line: bytes) -> dict[str, Any]:
     return message
 
 
-def _await_response(reader: _LineReader, deadline: float, early: list[dict[str, Any]]) -> dict[str, Any]:
+def _await_response(reader: LineReader, deadline: float, early: list[dict[str, Any]]) -> dict[str, Any]:
     """Read until our response; notifications seen meanwhile go to ``early``."""
     while True:
         line = reader.readline(deadline)
@@ -146,7 +119,7 @@ def _print_notification(message: dict[str, Any]) -> None:
     print(json.dumps(message), flush=True)
 
 
-def _follow(reader: _LineReader, early: list[dict[str, Any]]) -> int:
+def _follow(reader: LineReader, early: list[dict[str, Any]]) -> int:
     for message in early:
         _print_notification(message)
     while True:
@@ -171,7 +144,7 @@ def _call(args: argparse.Namespace, params: Any) -> int:
         except OSError as exc:
             print(f"desectctl: cannot connect to {args.socket}: {exc.strerror or exc}", file=sys.stderr)
             return EXIT_UNREACHABLE
-        reader = _LineReader(sock)
+        reader = LineReader(sock)
         early: list[dict[str, Any]] = []
         try:
             sock.sendall(json.dumps(request).encode() + b"\n")

@@ -31,6 +31,7 @@ log = structlog.get_logger(__name__)
 
 MODE_PP = 1
 STANDSTILL_CYCLES = 5          # position unchanged this many cycles = standstill
+RECOVERY_EVERY = 25            # cycles between recovery attempts while a reset is pending
 NMT_OPERATIONAL, NMT_START = 5, 0x01
 
 
@@ -121,6 +122,7 @@ class Robot:
         self.state = RobotState.ESTOP
         self.faults: list[Fault] = [Fault("estop", "e-stop latched at boot: reset to continue")]
         self._reset_requested = False
+        self._reset_cycles = 0
         self._enable_deadline = 0.0
         self._rx_event = threading.Event()
         self._on_change = on_change or (lambda: None)
@@ -178,11 +180,7 @@ class Robot:
             if self.state not in (RobotState.ESTOP, RobotState.FAULT):
                 return
             self._reset_requested = True
-            for axis in self.axes:
-                if axis.drive.driver.last_state is State.FAULT:
-                    axis.drive.driver.request_fault_reset()
-                if axis.drive.nmt_state not in (None, NMT_OPERATIONAL):
-                    self.network.send_message(0, [NMT_START, axis.drive.node_id])
+            self._reset_cycles = 0
 
     def cancel_reset(self) -> None:
         with self._lock:
@@ -300,8 +298,24 @@ class Robot:
                 causes.append(f"node {d.node_id} ({d.cfg.name}) sends no TPDO")
         return causes
 
+    def _recover_drives(self) -> None:
+        """While a reset is pending: fault-reset faulted drives, restart stopped nodes.
+
+        Repeated every RECOVERY_EVERY cycles, since a node that just came back may report
+        its NMT state only after the reset was asked for.
+        """
+        if self._reset_cycles % RECOVERY_EVERY == 0:
+            for axis in self.axes:
+                d = axis.drive
+                if decode(d.statusword) is State.FAULT and not d.driver.resetting:
+                    d.driver.request_fault_reset()
+                if d.nmt_state not in (None, NMT_OPERATIONAL):
+                    self.network.send_message(0, [NMT_START, d.node_id])
+        self._reset_cycles += 1
+
     def _advance_state(self, now: float) -> None:
         if self._reset_requested:
+            self._recover_drives()
             causes = self._causes_gone(now)
             if not causes and not any(a.drive.driver.resetting for a in self.axes):
                 self._reset_requested = False

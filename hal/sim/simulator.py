@@ -232,6 +232,7 @@ class Simulator:
             return {
                 "faults": list(self.faults),
                 "frames_dropped": self._transport.frames_dropped(),
-                "drives": {nid: {"position": d.motor.position, "state": d.state.value,
-                                 "nmt": d.nmt_state} for nid, d in self.drives.items()},
+                "drives": {nid: {"position": d.motor.position, "velocity": d.motor.velocity,
+                                 "state": d.state.value, "nmt": d.nmt_state,
+                                 "error_code": d.error_code} for nid, d in self.drives.items()},
             }

@@ -1,0 +1,76 @@
+"""End to end: `desectd --sim` (and `desect-sim`) as subprocesses, driven through the API."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from daemon.client import ApiClient, wait_for_daemon
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@dataclass
+class DaemonProc:
+    proc: subprocess.Popen[bytes]
+    socket: str
+    log: Path
+    client: ApiClient
+
+    def call(self, method: str, params=None, timeout: float = 30.0):
+        return self.client.call(method, params, timeout=timeout)
+
+    def stop(self) -> int:
+        self.client.close()
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        return self.proc.wait(20)
+
+
+def start_daemon(args: list[str], workdir: str) -> DaemonProc:
+    sock = os.path.join(workdir, "desectd.sock")
+    log = Path(workdir) / "desectd.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "daemon", *args, "--api-socket", sock],
+                                cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        client = wait_for_daemon(sock, 60.0, alive=lambda: proc.poll() is None)
+    except Exception:
+        proc.kill()
+        raise AssertionError(f"desectd did not come up:\n{log.read_text()[-3000:]}") from None
+    return DaemonProc(proc, sock, log, client)
+
+
+@pytest.fixture
+def workdir() -> Iterator[str]:
+    with tempfile.TemporaryDirectory(dir="/tmp", prefix="desect-e2e-") as d:
+        yield d
+
+
+@pytest.fixture
+def daemon_sim(workdir: str) -> Iterator[DaemonProc]:
+    d = start_daemon(["--sim"], workdir)
+    try:
+        yield d
+    finally:
+        rc = d.stop()
+        assert rc == 0, d.log.read_text()[-3000:]
+
+
+def log_events(log: Path) -> list[dict]:
+    events = []
+    for line in log.read_text().splitlines():
+        try:
+            events.append(json.loads(line))
+        except ValueError:
+            continue
+    return events

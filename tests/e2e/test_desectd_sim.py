@@ -1,0 +1,119 @@
+"""`desectd --sim` end to end through the API and `desectctl`, as a user runs it."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from daemon.client import ApiError
+from tests.e2e.conftest import ROOT, log_events
+
+
+def ctl(sock: str, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "daemon.ctl", "--socket", sock, *args],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+
+
+def test_status_has_the_contract_fields(daemon_sim) -> None:
+    s = daemon_sim.call("status")
+    assert s["state"] == "ESTOP"                      # safe boot
+    assert len(s["axes"]) == 7
+    for axis in s["axes"]:
+        assert set(axis) >= {"name", "node_id", "cia402_state", "position_counts", "target_counts"}
+        assert axis["cia402_state"] == "SWITCH ON DISABLED"
+    assert s["tracker"] == {"valid": False, "pose": None, "frame": "task"}
+    assert s["controller"] == {"active": None}
+    assert set(s["loop"]) >= {"rate_hz", "cycles", "overruns", "period_p99_us"}
+    assert s["loop"]["rate_hz"] == 250.0 and s["loop"]["cycles"] > 0
+    assert isinstance(s["faults"], list)
+    assert set(s["sim"]) >= {"can_endpoint", "tracker_port", "true_tip_pose"}
+    assert set(s["sim"]["can_endpoint"]) == {"host", "port", "channel"}
+    assert s["telemetry"] == {"recording": None, "live_url": None}
+
+
+def test_desectctl_reset_enable_jog_disable(daemon_sim) -> None:
+    sock = daemon_sim.socket
+    assert json.loads(ctl(sock, "reset").stdout) == {"state": "DISABLED"}
+    assert json.loads(ctl(sock, "enable").stdout) == {"state": "ENABLED"}
+    out = ctl(sock, "jog", '{"axis": "prox_0", "counts": 22528, "wait": true}')
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["to_counts"] == 22528
+    axes = json.loads(ctl(sock, "status").stdout)["axes"]
+    assert axes[0]["position_counts"] == pytest.approx(22528, abs=1)
+    assert json.loads(ctl(sock, "disable").stdout) == {"state": "DISABLED"}
+
+
+def test_desectctl_exit_codes(daemon_sim, workdir) -> None:
+    sock = daemon_sim.socket
+    assert ctl(sock, "status").returncode == 0
+    bad = ctl(sock, "enable")                         # refused in ESTOP
+    assert bad.returncode == 1 and "reset first" in bad.stderr
+    assert ctl(sock, "no.such.method").returncode == 1
+    assert ctl(sock, "jog", '{"axis": "nope", "counts": 1}').returncode == 1
+    assert ctl(f"{workdir}/absent.sock", "status").returncode == 2
+
+
+def test_bad_requests_get_errors_and_change_nothing(daemon_sim) -> None:
+    before = daemon_sim.call("status")["state"]
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as raw:
+        raw.connect(daemon_sim.socket)
+        raw.sendall(b"{not json\n")
+        assert json.loads(raw.recv(65536))["error"]["code"] == -32700
+        raw.sendall(b'{"jsonrpc": "2.0", "id": 1, "method": "jog", "params": {"axis": 1}}\n')
+        assert json.loads(raw.recv(65536))["error"]["code"] == -32602
+        try:                                          # oversized: error, this client closed
+            raw.sendall(b"x" * ((1 << 20) + 100) + b"\n")
+        except BrokenPipeError:
+            pass                                      # closed while we were still sending
+        assert json.loads(raw.recv(65536).splitlines()[0])["error"]["code"] == -32600
+    with pytest.raises(ApiError) as err:
+        daemon_sim.call("sim.fault", {"kind": "meteor"})
+    assert err.value.code == -32602
+    assert daemon_sim.call("status")["state"] == before      # the other client is unaffected
+
+
+def test_drive_fault_through_the_api(daemon_sim) -> None:
+    daemon_sim.call("reset")
+    daemon_sim.call("enable")
+    daemon_sim.call("sim.fault", {"kind": "drive_fault", "node": 2})
+    client = daemon_sim.client
+    faults = []
+    for _ in range(100):
+        s = client.call("status")
+        if s["state"] == "FAULT":
+            faults = s["faults"]
+            break
+        client.call("subscribe")                      # a round trip, then look again
+    assert any(f["code"] == "drive_fault" and "node 2" in f["message"] for f in faults)
+    with pytest.raises(ApiError):
+        daemon_sim.call("enable")
+    assert daemon_sim.call("reset") == {"state": "DISABLED"}
+    assert daemon_sim.call("enable") == {"state": "ENABLED"}
+
+
+def test_subscribe_pushes_state_changes(daemon_sim) -> None:
+    first = daemon_sim.call("subscribe")
+    assert first["state"] == "ESTOP"
+    daemon_sim.call("reset")
+    seen = []
+    while (note := daemon_sim.client.next_notification(5.0)) is not None:
+        seen.append(note["params"].get("state"))
+        if "DISABLED" in seen:
+            break
+    assert "DISABLED" in seen
+
+
+def test_sigterm_disables_and_exits_zero(workdir) -> None:
+    from tests.e2e.conftest import start_daemon
+    d = start_daemon(["--sim"], workdir)
+    d.call("reset")
+    d.call("enable")
+    assert d.stop() == 0
+    events = log_events(d.log)
+    names = [e.get("event") for e in events]
+    assert "desectd.stopped" in names
+    assert any(e.get("event") == "robot.state" and e.get("new") == "ESTOP" for e in events)

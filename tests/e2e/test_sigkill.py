@@ -1,0 +1,61 @@
+"""Daemon killed with SIGKILL: the drives stop by themselves (0x1016 + 0x6007 at work)."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from daemon.client import ApiClient
+from tests.e2e.conftest import ROOT, start_daemon
+
+
+def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
+    sim = subprocess.Popen([sys.executable, "-m", "hal.sim", "--control-socket",
+                            f"{workdir}/sim.sock"], cwd=ROOT, stdout=subprocess.PIPE,
+                           stderr=subprocess.DEVNULL, text=True)
+    try:
+        ready = None
+        for line in sim.stdout:                          # structured logs, then the ready line
+            if '"sim.ready"' in line:
+                ready = json.loads(line)
+                break
+        assert ready is not None, "desect-sim never became ready"
+        port = ready["can_endpoint"]["port"]
+        text = (ROOT / "config" / "sim.toml").read_text()
+        cfg = Path(workdir) / "hw.toml"
+        cfg.write_text(re.sub(r"(?m)^port = 0 .*$", f"port = {port}", text))
+        daemon = start_daemon(["--config", str(cfg)], workdir)
+        daemon.call("reset")
+        daemon.call("enable")
+        daemon.call("jog", {"axis": "translation", "counts": 600000})
+        with ApiClient(ready["control_socket"]) as simctl:
+            moving = False
+            for _ in range(200):
+                drive = simctl.call("sim.info")["drives"]["6"]
+                if drive["position"] > 20000:
+                    moving = True
+                    break
+            assert moving, drive
+            daemon.proc.kill()                           # SIGKILL: no clean-up of any kind
+            killed_at = time.monotonic()
+            daemon.proc.wait(10)
+            stopped = None
+            while time.monotonic() - killed_at < 5.0:
+                info = simctl.call("sim.info")["drives"]
+                if all(d["state"] in ("SWITCH ON DISABLED", "QUICK STOP ACTIVE")
+                       and d["velocity"] == 0 for d in info.values()):
+                    stopped = time.monotonic() - killed_at
+                    break
+            assert stopped is not None, info
+            final = info["6"]["position"]
+            assert final < 600000                         # the move did not run to its end
+            consumer_s = 0.250
+            assert stopped < consumer_s + 1.0, stopped    # heartbeat timeout + ramp, generous
+            assert info["6"]["error_code"] == 0x8130      # the drive saw the heartbeat loss
+    finally:
+        sim.terminate()
+        sim.wait(10)

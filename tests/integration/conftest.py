@@ -1,0 +1,120 @@
+"""In-process rig: the simulated drives and the daemon core on one python-can virtual bus."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+import canopen
+import pytest
+
+from daemon.config import Config, load_config
+from daemon.cycle import CycleThread
+from daemon.robot import Robot, RobotState
+from hal.axes import DriveAxis, bring_up
+from hal.sim.simulator import BusTransport, Simulator
+
+_channels = itertools.count()
+
+
+def rig_config(**bus_overrides: object) -> Config:
+    cfg = load_config("config/sim.toml")
+    bus = dataclasses.replace(cfg.bus, interface="virtual",
+                              channel=f"rig{next(_channels)}-{threading.get_ident()}",
+                              **bus_overrides)
+    return dataclasses.replace(cfg, bus=bus)
+
+
+class Rig:
+    """Simulator + bring-up + robot + cycle thread; waits are counted in cycles."""
+
+    def __init__(self, config: Config, sim_setup: Callable[[Simulator], None] | None = None):
+        self.config = config
+        self.sim = Simulator(config, BusTransport({"interface": "virtual",
+                                                   "channel": config.bus.channel}))
+        self.sim.start()
+        if sim_setup is not None:
+            sim_setup(self.sim)
+        self.network = canopen.Network()
+        self.network.NOTIFIER_SHUTDOWN_TIMEOUT = 0.2
+        self.network.connect(interface="virtual", channel=config.bus.channel)
+        self.drives = [DriveAxis(self.network, a, config.drives, config.bus,
+                                 config.cycle_period_s) for a in config.axes]
+        self.cycle: CycleThread | None = None
+        self.robot: Robot | None = None
+        self.healthy_cycles = 0
+
+    def bring_up(self) -> list:
+        reports = bring_up(self.network, self.drives)
+        self.robot = Robot(self.config, self.network, self.drives,
+                           on_healthy_cycle=self._healthy)
+        self.cycle = CycleThread(self.config.cycle_period_s, self.robot.cycle)
+        self.cycle.start()
+        assert self.cycle.wait_cycles(3, 5.0)
+        return reports
+
+    def _healthy(self) -> None:
+        self.healthy_cycles += 1
+
+    def wait_for(self, predicate: Callable[[], bool], cycles: int = 500) -> bool:
+        """Re-check ``predicate`` after every cycle, for at most ``cycles`` cycles."""
+        assert self.cycle is not None
+        for _ in range(cycles):
+            if predicate():
+                return True
+            if not self.cycle.wait_cycles(1, 2.0):
+                return predicate()
+        return predicate()
+
+    def state(self) -> RobotState:
+        assert self.robot is not None
+        return self.robot.state
+
+    def enable(self) -> None:
+        """From the boot ESTOP latch to ENABLED, as an operator would."""
+        assert self.robot is not None
+        self.robot.request_reset()
+        assert self.wait_for(lambda: self.state() is RobotState.DISABLED), self.robot.reset_blockers
+        self.robot.enable()
+        assert self.wait_for(lambda: self.state() is RobotState.ENABLED), self.robot.snapshot()
+
+    def close(self) -> None:
+        if self.cycle is not None:
+            self.cycle.stop()
+        self.network.disconnect()
+        self.sim.stop()
+
+    def fault_codes(self) -> list[str]:
+        assert self.robot is not None
+        return [f["code"] for f in self.robot.snapshot()["faults"]]
+
+
+@pytest.fixture
+def rig() -> Iterator[Rig]:
+    r = Rig(rig_config())
+    try:
+        r.bring_up()
+        yield r
+    finally:
+        r.close()
+
+
+@pytest.fixture
+def make_rig() -> Iterator[Callable[..., Rig]]:
+    made: list[Rig] = []
+
+    def factory(config: Config | None = None, sim_setup=None) -> Rig:
+        r = Rig(config or rig_config(), sim_setup)
+        made.append(r)
+        return r
+
+    yield factory
+    for r in made:
+        r.close()
+
+
+def monotonic_ms() -> float:
+    return time.monotonic() * 1000.0

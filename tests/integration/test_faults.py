@@ -1,0 +1,86 @@
+"""Fault paths on the in-process rig: drive fault, silent node, frame loss, bus health."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from daemon.robot import CommandError, RobotState
+
+
+def test_drive_fault_latches_fault_and_reset_clears_it(rig) -> None:
+    rig.enable()
+    rig.sim.inject("drive_fault", {"node": 3, "code": 0x2310})
+    assert rig.wait_for(lambda: rig.state() is RobotState.FAULT)
+    fault = rig.robot.snapshot()["faults"][-1]
+    assert fault["code"] == "drive_fault"
+    assert "node 3" in fault["message"] and "0x2310" in fault["message"]
+    # Every other axis was quick-stopped and disabled.
+    assert rig.wait_for(lambda: all(a["cia402_state"] in ("SWITCH ON DISABLED", "FAULT")
+                                    for a in rig.robot.snapshot()["axes"]))
+    with pytest.raises(CommandError):
+        rig.robot.enable()
+    rig.robot.request_reset()                             # fault reset edge to node 3
+    assert rig.wait_for(lambda: rig.state() is RobotState.DISABLED), rig.robot.reset_blockers
+    assert rig.sim.drives[3].state.value == "SWITCH ON DISABLED"
+    rig.robot.enable()
+    assert rig.wait_for(lambda: rig.state() is RobotState.ENABLED)
+
+
+def test_silent_node_faults_within_its_heartbeat_timeout(rig) -> None:
+    rig.enable()
+    t0 = time.monotonic()
+    rig.sim.inject("node_silent", {"node": 5})
+    assert rig.wait_for(lambda: "node_silent" in rig.fault_codes())
+    detected = time.monotonic() - t0
+    assert rig.state() is RobotState.FAULT
+    timeout = rig.config.bus.node_heartbeat_timeout_ms / 1000.0
+    assert detected >= timeout * 0.5                      # not before the node could be late
+    rig.robot.request_reset()                             # cause still present: refused
+    assert rig.wait_for(lambda: bool(rig.robot.reset_blockers), cycles=50)
+    assert any("node 5" in b for b in rig.robot.reset_blockers)
+    rig.robot.cancel_reset()
+    rig.sim.clear()
+    rig.robot.request_reset()
+    assert rig.wait_for(lambda: rig.state() is RobotState.DISABLED, cycles=1000), \
+        rig.robot.reset_blockers
+    rig.robot.enable()
+    assert rig.wait_for(lambda: rig.state() is RobotState.ENABLED)
+
+
+def test_five_percent_frame_loss_keeps_running(rig) -> None:
+    rig.enable()
+    rig.sim.inject("frame_loss", {"probability": 0.05})
+    rig.robot.jog("dist_45", 20000)
+    assert rig.wait_for(lambda: not rig.robot.axis_moving("dist_45"), cycles=1000)
+    assert rig.state() is RobotState.ENABLED, rig.robot.snapshot()["faults"]
+    assert rig.sim.info()["frames_dropped"] > 0
+    assert rig.sim.drives[3].motor.position == pytest.approx(20000, abs=1)
+
+
+def test_total_frame_loss_faults_and_starves_the_watchdog(rig) -> None:
+    rig.enable()
+    rig.sim.inject("frame_loss", {"probability": 1.0})
+    assert rig.wait_for(lambda: "pdo_timeout" in rig.fault_codes())
+    assert rig.state() is RobotState.FAULT
+    rig.wait_for(lambda: False, cycles=int(1.2 * rig.config.bus.cycle_hz))  # > 1 s, no TPDO
+    fed = rig.healthy_cycles
+    rig.wait_for(lambda: False, cycles=50)
+    assert rig.healthy_cycles == fed                      # a dead bus no longer feeds it
+
+
+def test_heartbeat_loss_on_the_drive_side_quick_stops_it(rig) -> None:
+    """If the daemon's heartbeat stops, each drive stops itself per 0x6007 (quick stop)."""
+    rig.enable()
+    rig.robot.jog("translation", 400000)
+    assert rig.wait_for(lambda: abs(rig.sim.drives[6].motor.velocity) > 1000)
+    rig.cycle.stop()                                      # daemon "hangs": no SYNC, no heartbeat
+    deadline = time.monotonic() + 5.0
+    drive = rig.sim.drives[6]
+    while time.monotonic() < deadline and not (drive.motor.at_rest
+                                               and drive.state.value == "SWITCH ON DISABLED"):
+        rig.sim._stop.wait(0.01)                          # condition poll on the sim's clock
+    assert drive.motor.at_rest and drive.state.value == "SWITCH ON DISABLED"
+    assert drive.error_code == 0x8130
+    assert drive.nmt_state == 127                         # 0x1029 = 0: pre-operational

@@ -1,0 +1,75 @@
+"""Enable, jog, disable, e-stop and the latches, on the in-process rig."""
+
+from __future__ import annotations
+
+import pytest
+
+from daemon.robot import CommandError, RobotState
+
+
+def _states(rig) -> set[str]:
+    return {a["cia402_state"] for a in rig.robot.snapshot()["axes"]}
+
+
+def test_boots_latched_and_refuses_enable(rig) -> None:
+    assert rig.state() is RobotState.ESTOP
+    with pytest.raises(CommandError, match="reset first"):
+        rig.robot.enable()
+    assert _states(rig) == {"SWITCH ON DISABLED"}
+
+
+def test_enable_jog_disable(rig) -> None:
+    rig.enable()
+    assert _states(rig) == {"OPERATION ENABLED"}
+    start = rig.sim.drives[1].motor.position
+    result = rig.robot.jog("prox_0", 11264)
+    assert result["to_counts"] == int(start) + 11264
+    assert rig.wait_for(lambda: not rig.robot.axis_moving("prox_0"))
+    assert rig.sim.drives[1].motor.position == pytest.approx(start + 11264, abs=1)
+    assert rig.sim.drives[2].motor.position == pytest.approx(0, abs=1)    # others held still
+    rig.robot.disable()
+    assert rig.wait_for(lambda: _states(rig) == {"SWITCH ON DISABLED"})
+    assert rig.state() is RobotState.DISABLED
+
+
+def test_jog_outside_soft_limits_is_rejected_and_changes_nothing(rig) -> None:
+    rig.enable()
+    axis = rig.config.axis("prox_0")
+    with pytest.raises(CommandError, match="soft limits"):
+        rig.robot.jog("prox_0", axis.max_counts + 1)
+    assert rig.robot.snapshot()["axes"][0]["target_counts"] == 0
+    assert not rig.robot.axis_moving("prox_0")
+
+
+def test_jog_needs_enabled(rig) -> None:
+    rig.robot.request_reset()
+    assert rig.wait_for(lambda: rig.state() is RobotState.DISABLED)
+    with pytest.raises(CommandError, match="ENABLED"):
+        rig.robot.jog("prox_0", 100)
+
+
+def test_estop_quick_stops_then_disables_and_never_resumes(rig) -> None:
+    rig.enable()
+    rig.robot.jog("translation", 400000)                  # a long move
+    assert rig.wait_for(lambda: abs(rig.sim.drives[6].motor.velocity) > 1000)
+    rig.robot.estop("test")
+    assert rig.state() is RobotState.ESTOP
+    assert rig.wait_for(lambda: rig.sim.drives[6].motor.at_rest)
+    assert rig.wait_for(lambda: _states(rig) == {"SWITCH ON DISABLED"})
+    stopped_at = rig.sim.drives[6].motor.position
+    assert stopped_at < 400000                            # the move was cut short
+    rig.robot.request_reset()
+    assert rig.wait_for(lambda: rig.state() is RobotState.DISABLED)
+    assert rig.wait_for(lambda: False, cycles=25) is False   # 25 cycles later, still parked
+    assert rig.sim.drives[6].motor.position == stopped_at
+    assert _states(rig) == {"SWITCH ON DISABLED"}
+
+
+def test_enable_is_bumpless(rig) -> None:
+    """Enabling holds the measured position, whatever target the drive had before."""
+    with rig.sim.lock:
+        rig.sim.drives[3].motor.position = 5000.0         # moved by hand while disabled
+    rig.enable()
+    assert rig.wait_for(lambda: False, cycles=10) is False
+    assert rig.sim.drives[3].motor.position == pytest.approx(5000.0, abs=1)
+    assert rig.robot.snapshot()["axes"][2]["target_counts"] == pytest.approx(5000, abs=1)
