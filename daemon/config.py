@@ -44,6 +44,9 @@ class BusConfig:
     host: str = _spec("127.0.0.1", doc="socketcand only")
     port: int = _spec(29536, lo=0, hi=65535, doc="socketcand only; 0 = given by the simulator")
     cycle_hz: float = _spec(250.0, lo=10.0, hi=1000.0)
+    sync_source: Literal["auto", "cycle", "kernel", "external"] = _spec(
+        "auto", doc="who sends SYNC: the cycle thread, the kernel's broadcast manager "
+                    "(SocketCAN), or another master; auto = kernel on socketcan, else cycle")
     master_node_id: int = _spec(127, lo=1, hi=127)
     master_heartbeat_ms: int = _spec(20, lo=1, hi=1000, doc="the daemon's own heartbeat period")
     consumer_heartbeat_ms: int = _spec(100, lo=10, hi=65535,
@@ -115,6 +118,13 @@ class Config:
     @property
     def cycle_period_s(self) -> float:
         return 1.0 / self.bus.cycle_hz
+
+    @property
+    def sync_source(self) -> str:
+        """The resolved SYNC source ("auto" decided by the interface)."""
+        if self.bus.sync_source != "auto":
+            return self.bus.sync_source
+        return "kernel" if self.bus.interface == "socketcan" else "cycle"
 
     def axis(self, name: str) -> AxisConfig:
         for ax in self.axes:
@@ -208,6 +218,8 @@ def _check_consistency(cfg: Config, where: str) -> None:
                           f"bus.master_heartbeat_ms ({cfg.bus.master_heartbeat_ms})")
     if cfg.bus.node_heartbeat_timeout_ms <= cfg.bus.node_heartbeat_ms:
         raise ConfigError(f"{where}: bus.node_heartbeat_timeout_ms: must exceed bus.node_heartbeat_ms")
+    if cfg.bus.sync_source == "kernel" and cfg.bus.interface != "socketcan":
+        raise ConfigError(f"{where}: bus.sync_source: 'kernel' needs interface 'socketcan'")
     if cfg.bus.tpdo_wait_us / 1000.0 >= period_ms:
         raise ConfigError(f"{where}: bus.tpdo_wait_us: must be shorter than the cycle ({period_ms:.3f} ms)")
 

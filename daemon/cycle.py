@@ -8,6 +8,7 @@ body overruns, the missed deadlines are skipped and counted, never burst.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import threading
 import time
@@ -20,7 +21,8 @@ import structlog
 
 log = structlog.get_logger(__name__)
 
-SPIN_MARGIN_S = 0.0012      # sleep until this long before the deadline, then spin
+SPIN_MARGIN_S = 0.0003      # sleep until this long before the deadline, then spin
+PR_SET_TIMERSLACK = 29      # prctl: the kernel may delay this thread's wake-ups by the slack
 STATS_WINDOW = 7500         # periods kept for percentiles: 30 s at 250 Hz
 
 
@@ -46,12 +48,45 @@ class CycleStats:
         return dict(self.__dict__)
 
 
+class TimerClock:
+    """The cycle keeps its own time: absolute deadlines on the monotonic clock."""
+
+    def wait(self, deadline: float, period_s: float) -> None:
+        _sleep_until(deadline)
+
+
+class BusSyncClock:
+    """The cycle is clocked by SYNC frames seen on the bus.
+
+    Used when something else produces the SYNC: the kernel's broadcast manager on SocketCAN
+    (no Python jitter at all) or another SYNC master. ``on_sync`` runs in the CAN reader
+    thread; ``hook`` runs there first, so per-SYNC bookkeeping happens before any reply.
+    """
+
+    def __init__(self, hook: Callable[[], None] = lambda: None) -> None:
+        self._event = threading.Event()
+        self.hook = hook
+        self.syncs = 0
+
+    def on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self.hook()
+        self.syncs += 1
+        self._event.set()
+
+    def wait(self, deadline: float, period_s: float) -> None:
+        """Until the next SYNC; a missing SYNC lets the cycle run one period late, not hang."""
+        self._event.wait(max(0.0, deadline - time.monotonic()) + period_s)
+        self._event.clear()
+
+
 class CycleThread:
     """Runs ``body(tick)`` every ``period_s`` seconds in its own thread until stopped."""
 
     def __init__(self, period_s: float, body: Callable[[Tick], None], name: str = "cycle",
-                 realtime_priority: int = 0) -> None:
+                 realtime_priority: int = 0, clock: TimerClock | BusSyncClock | None = None
+                 ) -> None:
         self.period_s = period_s
+        self.clock = clock or TimerClock()
         self._body = body
         self._name = name
         self._rt_priority = realtime_priority
@@ -63,6 +98,7 @@ class CycleThread:
         self.overruns = 0
         self.consecutive_overruns = 0
         self.error: BaseException | None = None
+        self._reset_pending = False
         self._cycle_done = threading.Condition()
 
     def start(self) -> None:
@@ -86,6 +122,15 @@ class CycleThread:
                 and self.cycles >= goal
 
     def _try_realtime(self) -> None:
+        """Tighten this thread's timing: 1 ns timer slack (default 50 us), optional FIFO.
+
+        The spin margin is short on purpose: on a VM whose vCPUs get descheduled in
+        proportion to the CPU they burn, a long spin causes more late cycles than it saves.
+        """
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0)
+        except (OSError, AttributeError):
+            log.info("cycle.timerslack_unavailable")
         if self._rt_priority <= 0:
             return
         try:
@@ -102,8 +147,10 @@ class CycleThread:
         last_start: float | None = None
         while not self._stop.is_set():
             deadline = t0 + k * period
-            _sleep_until(deadline)
+            self.clock.wait(deadline, period)
             started = time.monotonic()
+            if self._reset_pending:
+                self._reset_pending, last_start = False, None
             if last_start is not None:
                 self._periods.append(started - last_start)
             last_start = started
@@ -129,6 +176,13 @@ class CycleThread:
         with self._cycle_done:
             self._cycle_done.notify_all()
 
+    def reset_stats(self) -> None:
+        """Start a fresh measurement window (benchmarks); counters restart from zero."""
+        self._periods.clear()
+        self._bodies.clear()
+        self.overruns = 0
+        self._reset_pending = True
+
     def stats(self) -> CycleStats:
         periods = np.fromiter(self._periods, dtype=float) * 1e6 if self._periods else np.zeros(1)
         bodies = np.fromiter(self._bodies, dtype=float) * 1e6 if self._bodies else np.zeros(1)
@@ -141,9 +195,13 @@ class CycleThread:
 
 
 def _sleep_until(deadline: float) -> None:
-    """Hybrid wait: coarse sleep, then spin to the deadline."""
+    """Hybrid wait: coarse sleep, then spin to the deadline.
+
+    The spin calls sleep(0), which releases the GIL on every turn: the CAN reader thread
+    can deliver frames meanwhile instead of waiting out a switch interval.
+    """
     remaining = deadline - time.monotonic() - SPIN_MARGIN_S
     if remaining > 0:
         time.sleep(remaining)
     while time.monotonic() < deadline:
-        pass
+        time.sleep(0)

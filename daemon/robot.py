@@ -113,8 +113,10 @@ class Robot:
 
     def __init__(self, config: Config, network: canopen.Network, drives: list[DriveAxis],
                  on_change: Callable[[], None] | None = None,
-                 on_healthy_cycle: Callable[[], None] | None = None) -> None:
+                 on_healthy_cycle: Callable[[], None] | None = None,
+                 produces_sync: bool = True) -> None:
         self.config = config
+        self.produces_sync = produces_sync      # False: the SYNC comes from the kernel/bus
         self.network = network
         self.axes = [AxisRuntime(d, d.cfg) for d in drives]
         self._by_name = {a.cfg.name: a for a in self.axes}
@@ -132,6 +134,8 @@ class Robot:
         self._master_hb_id = 0x700 + config.bus.master_node_id
         self._last_rx_time = time.monotonic()
         self.reset_blockers: list[str] = []
+        self.fault_info_wanted: set[int] = set()          # nodes whose fault objects to read
+        self.fault_info: dict[int, dict[str, Any]] = {}   # node → what 0x1001/0x603F said
         for axis in self.axes:
             axis.drive.on_tpdo = self._tpdo_arrived
         self._expected: dict[int, int] = {}
@@ -164,15 +168,17 @@ class Robot:
         with self._lock:
             self._fault_locked(code, message)
 
-    def _fault_locked(self, code: str, message: str) -> None:
+    def _fault_locked(self, code: str, message: str) -> bool:
+        """Record a fault (once) and latch FAULT; True when it is new."""
         if any(f.code == code and f.message == message for f in self.faults):
-            return
+            return False
         self.faults.append(Fault(code, message))
         log.error("robot.fault", code=code, message=message)
         if self.state is not RobotState.ESTOP:
             self._set_state(RobotState.FAULT)
         else:
             self._on_change()
+        return True
 
     def request_reset(self) -> None:
         """Ask the cycle to clear the latch; see :meth:`reset_outcome` for the answer."""
@@ -181,6 +187,16 @@ class Robot:
                 return
             self._reset_requested = True
             self._reset_cycles = 0
+
+    def take_fault_info_requests(self) -> list[DriveAxis]:
+        with self._lock:
+            nodes, self.fault_info_wanted = self.fault_info_wanted, set()
+        return [a.drive for a in self.axes if a.drive.node_id in nodes]
+
+    def record_fault_info(self, node_id: int, info: dict[str, Any]) -> None:
+        with self._lock:
+            self.fault_info[node_id] = info
+        self._on_change()
 
     def cancel_reset(self) -> None:
         with self._lock:
@@ -224,6 +240,11 @@ class Robot:
     def _cause_text(self) -> str:
         return "; ".join(f.message for f in self.faults[-3:]) or "no recorded cause"
 
+    def arm_rx(self) -> None:
+        """Called at each SYNC: from now on wait for one fresh TPDO per axis."""
+        self._expected = {a.drive.node_id: a.drive.tpdo_count + 1 for a in self.axes}
+        self._rx_event.clear()
+
     def _tpdo_arrived(self, drive: DriveAxis) -> None:
         """Notifier thread: signal the cycle once every axis has reported for this SYNC."""
         expected = self._expected
@@ -233,10 +254,10 @@ class Robot:
     # ----------------------------------------------------------------------- the cycle
     def cycle(self, tick: Tick) -> None:
         """One control cycle. Runs in the cycle thread only."""
-        self._expected = {a.drive.node_id: a.drive.tpdo_count + 1 for a in self.axes}
-        self._rx_event.clear()
         try:
-            self.network.sync.transmit()
+            if self.produces_sync:
+                self.arm_rx()
+                self.network.sync.transmit()
             self._rx_event.wait(self.config.bus.tpdo_wait_us / 1e6)
             now = time.monotonic()
             with self._lock:
@@ -276,8 +297,9 @@ class Robot:
             if decode(d.statusword) in (State.FAULT, State.FAULT_REACTION_ACTIVE) \
                     and not d.driver.resetting:
                 emcy = d.last_emcy.text if d.last_emcy else "no EMCY received"
-                self._fault_locked("drive_fault", f"node {d.node_id} ({d.cfg.name}): drive fault: "
-                                   f"{emcy}")
+                if self._fault_locked("drive_fault", f"node {d.node_id} ({d.cfg.name}): "
+                                      f"drive fault: {emcy}"):
+                    self.fault_info_wanted.add(d.node_id)     # 0x1001/0x603F, read by SDO
             moved = abs(d.position - axis.last_position) > 1
             axis.still_cycles = 0 if moved else axis.still_cycles + 1
             axis.last_position = d.position
@@ -320,6 +342,7 @@ class Robot:
             if not causes and not any(a.drive.driver.resetting for a in self.axes):
                 self._reset_requested = False
                 self.faults.clear()
+                self.fault_info.clear()
                 self._set_state(RobotState.DISABLED)
             self.reset_blockers = causes
         if self.state is RobotState.ENABLING:
@@ -385,6 +408,7 @@ class Robot:
                     "last_emcy": None if d.last_emcy is None else {
                         "code": d.last_emcy.code, "text": d.last_emcy.text,
                         "time": d.last_emcy.time},
+                    "fault_info": self.fault_info.get(d.node_id),
                 })
             return {"state": self.state.value, "axes": axes,
                     "faults": [f.as_dict() for f in self.faults]}

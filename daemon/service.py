@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import os
 import signal
 import sys
 import time
@@ -18,12 +19,13 @@ import structlog
 
 from daemon.api import ApiServer, RpcError, app_error, invalid_params, require
 from daemon.config import Config
-from daemon.cycle import CycleThread
+from daemon.cycle import BusSyncClock, CycleThread
 from daemon.notify import SystemdNotifier
 from daemon.robot import CommandError, Robot, RobotState
 from daemon.simlink import SimLink
 from hal.axes import DriveAxis, bring_up
 from hal.bus import bus_kwargs
+from hal.emcy import describe_emcy
 
 log = structlog.get_logger(__name__)
 
@@ -33,6 +35,23 @@ ERR_RESET = -32003        # latch cannot be cleared yet
 ERR_NOT_SIM = -32004      # sim.* outside sim mode
 ERR_TIMEOUT = -32005      # the robot did not get there in time
 SWITCH_INTERVAL_S = 0.0005  # GIL hand-over: keeps the cycle thread's wake-ups on time
+
+
+def make_cycle(config: Config, network: canopen.Network, robot: Robot) -> CycleThread:
+    """The cycle thread, clocked per ``bus.sync_source``.
+
+    cycle: the thread keeps time and sends SYNC itself. kernel: SocketCAN's broadcast
+    manager sends SYNC with no Python jitter and the thread runs on each SYNC it sees.
+    external: another SYNC master on the bus clocks the thread the same way.
+    """
+    source = config.sync_source
+    if source == "cycle":
+        return CycleThread(config.cycle_period_s, robot.cycle)
+    clock = BusSyncClock(hook=robot.arm_rx)
+    network.subscribe(0x80, clock.on_sync)
+    if source == "kernel":
+        network.sync.start(config.cycle_period_s)
+    return CycleThread(config.cycle_period_s, robot.cycle, clock=clock)
 
 
 class Daemon:
@@ -54,6 +73,7 @@ class Daemon:
         self._subscribers: set[Any] = set()
         self._last_watchdog = 0.0
         self.started_at = time.monotonic()
+        self.bringup_s: float | None = None
 
     # ----------------------------------------------------------------------- lifecycle
     async def start(self) -> None:
@@ -67,11 +87,13 @@ class Daemon:
                             self.config.cycle_period_s) for a in self.config.axes]
         t0 = time.monotonic()
         reports = await asyncio.to_thread(bring_up, self.network, drives)
-        log.info("drives.configured", seconds=round(time.monotonic() - t0, 3),
+        self.bringup_s = time.monotonic() - t0
+        log.info("drives.configured", seconds=round(self.bringup_s, 3),
                  nodes=[{"node": r.node_id, "mode": r.mode, **r.identity} for r in reports])
         self.robot = Robot(self.config, self.network, drives, on_change=self._signal_change,
-                           on_healthy_cycle=self._feed_watchdog)
-        self.cycle = CycleThread(self.config.cycle_period_s, self.robot.cycle)
+                           on_healthy_cycle=self._feed_watchdog,
+                           produces_sync=self.config.sync_source == "cycle")
+        self.cycle = make_cycle(self.config, self.network, self.robot)
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         gc.collect()
         gc.freeze()                  # start-up objects never reach a gen-2 pause again
@@ -93,9 +115,11 @@ class Daemon:
             log.error("desectd.start_failed", error=str(exc))
             await self.shutdown()
             return 1
-        pusher = asyncio.create_task(self._push_changes())
+        tasks = [asyncio.create_task(self._push_changes()),
+                 asyncio.create_task(self._read_fault_objects())]
         await self._stop.wait()
-        pusher.cancel()
+        for task in tasks:
+            task.cancel()
         await self.shutdown()
         return 0
 
@@ -110,6 +134,7 @@ class Daemon:
             self.robot.estop("daemon stopping")
             await self._wait(lambda: self._all_disabled(), 1.0)
             self.cycle.stop()
+            self.network.sync.stop()
         await self.api.stop()
         if self.network.bus is not None:
             self.network.disconnect()
@@ -176,6 +201,21 @@ class Daemon:
                         self._subscribers.discard(conn)
             await asyncio.sleep(0.02)        # coalesce bursts: at most 50 pushes/s
 
+    async def _read_fault_objects(self) -> None:
+        """After a drive fault, read its 0x1001/0x603F by SDO, off the cycle and notifier."""
+        assert self.robot is not None
+        while True:
+            await self._next_change(1.0)
+            for drive in self.robot.take_fault_info_requests():
+                try:
+                    info = await asyncio.to_thread(drive.read_fault_info)
+                except Exception as exc:             # a silent node cannot answer: say so
+                    info = {"error": f"SDO read failed: {exc}"}
+                else:
+                    info["text"] = describe_emcy(info["error_code"], info["error_register"])
+                log.warning("drive.fault_objects", node=drive.node_id, **info)
+                self.robot.record_fault_info(drive.node_id, info)
+
     # ----------------------------------------------------------------------- API
     def _register_api(self) -> None:
         api = self.api
@@ -188,6 +228,8 @@ class Daemon:
         api.register("subscribe", self._api_subscribe, pass_connection=True)
         api.register("sim.fault", self._api_sim_fault)
         api.register("sim.clear", self._api_sim_clear)
+        api.register("sim.info", self._api_sim_info)
+        api.register("loop.reset_stats", self._api_reset_stats)
 
     def _status(self) -> dict[str, Any]:
         assert self.robot is not None and self.cycle is not None
@@ -205,6 +247,8 @@ class Daemon:
             "telemetry": {"recording": None, "live_url": None},
             "api": {"clients": self.api.connections},
             "uptime_s": round(time.monotonic() - self.started_at, 3),
+            "bringup_s": None if self.bringup_s is None else round(self.bringup_s, 4),
+            "pid": os.getpid(),
         }
         if self.sim is not None:
             status["sim"] = {**self.sim.endpoint, "true_tip_pose": None}
@@ -292,6 +336,16 @@ class Daemon:
             raise
         except ValueError as exc:
             raise invalid_params(str(exc)) from None
+
+    async def _api_reset_stats(self, params: Any) -> dict[str, Any]:
+        assert self.cycle is not None
+        self.cycle.reset_stats()
+        return {"reset": True}
+
+    async def _api_sim_info(self, params: Any) -> dict[str, Any]:
+        if self.sim is None:
+            raise app_error(ERR_NOT_SIM, "sim.info is only available in sim mode")
+        return await self.sim.info()
 
     async def _api_sim_clear(self, params: Any) -> dict[str, Any]:
         if self.sim is None:

@@ -33,6 +33,8 @@ class SimLink(Protocol):
 
     async def clear(self) -> dict[str, Any]: ...
 
+    async def info(self) -> dict[str, Any]: ...
+
     async def close(self) -> None: ...
 
 
@@ -70,7 +72,9 @@ class SimProcess:
     async def _call(self, method: str, params: dict[str, Any] | None = None) -> Any:
         reader, writer = await asyncio.open_unix_connection(self._control)
         try:
-            request = {"jsonrpc": "2.0", "id": next(self._ids), "method": method, "params": params}
+            request: dict[str, Any] = {"jsonrpc": "2.0", "id": next(self._ids), "method": method}
+            if params is not None:
+                request["params"] = params
             writer.write(json.dumps(request).encode() + b"\n")
             await writer.drain()
             reply = json.loads(await reader.readline())
@@ -85,6 +89,9 @@ class SimProcess:
 
     async def clear(self) -> dict[str, Any]:
         return await self._call("sim.clear")
+
+    async def info(self) -> dict[str, Any]:
+        return {**await self._call("sim.info"), "pid": self._proc.pid}
 
     async def close(self) -> None:
         if self._proc.poll() is None:
@@ -116,6 +123,9 @@ class LocalSim:
     async def clear(self) -> dict[str, Any]:
         self._sim.clear()
         return {"cleared": True}
+
+    async def info(self) -> dict[str, Any]:
+        return self._sim.info()
 
     async def close(self) -> None:
         return None

@@ -89,6 +89,12 @@ def test_drive_fault_through_the_api(daemon_sim) -> None:
             break
         client.call("subscribe")                      # a round trip, then look again
     assert any(f["code"] == "drive_fault" and "node 2" in f["message"] for f in faults)
+    info = None
+    for _ in range(200):                              # 0x1001/0x603F come by SDO afterwards
+        info = client.call("status")["axes"][1]["fault_info"]
+        if info:
+            break
+    assert info["error_code"] == 0x2310 and info["error_register"] & 0x02   # current bit
     with pytest.raises(ApiError):
         daemon_sim.call("enable")
     assert daemon_sim.call("reset") == {"state": "DISABLED"}

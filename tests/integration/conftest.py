@@ -13,6 +13,7 @@ import pytest
 
 from daemon.config import Config, load_config
 from daemon.cycle import CycleThread
+from daemon.service import make_cycle
 from daemon.robot import Robot, RobotState
 from hal.axes import DriveAxis, bring_up
 from hal.sim.simulator import BusTransport, Simulator
@@ -50,8 +51,9 @@ class Rig:
     def bring_up(self) -> list:
         reports = bring_up(self.network, self.drives)
         self.robot = Robot(self.config, self.network, self.drives,
-                           on_healthy_cycle=self._healthy)
-        self.cycle = CycleThread(self.config.cycle_period_s, self.robot.cycle)
+                           on_healthy_cycle=self._healthy,
+                           produces_sync=self.config.sync_source == "cycle")
+        self.cycle = make_cycle(self.config, self.network, self.robot)
         self.cycle.start()
         assert self.cycle.wait_cycles(3, 5.0)
         return reports

@@ -1,0 +1,1 @@
+"""Shared code of the executables in tools/ (not installed; tools put this folder on sys.path)."""
