@@ -24,7 +24,7 @@ import canopen
 import structlog
 from canopen.emcy import EmcyError
 from canopen.sdo import SdoVariable
-from canopen.sdo.exceptions import SdoError
+from canopen.sdo.exceptions import SdoCommunicationError, SdoError
 
 from daemon.config import AxisConfig, BusConfig, DriveConfig
 from hal.cia402 import Cia402Driver
@@ -36,6 +36,7 @@ EDS_PATH = Path(__file__).parent / "sim" / "drive.eds"
 MODE_CODES = {"pp": 1, "csp": 8}
 MODE_SUPPORT_BIT = {1: 0, 8: 7}      # 0x6502 bit per mode
 NMT_RESET_COMMUNICATION, NMT_START = 0x82, 0x01
+SDO_ATTEMPTS = 3
 
 
 class BringUpError(RuntimeError):
@@ -127,8 +128,8 @@ class DriveAxis:
         """Write then read back; a mismatch is a BringUpError naming the object."""
         try:
             var = self._var(index, sub)
-            var.raw = value
-            back = var.raw
+            self._retrying(lambda: setattr(var, "raw", value))
+            back = self._retrying(lambda: var.raw)
         except SdoError as exc:
             raise BringUpError(f"node {self.node_id} ({self.cfg.name}): writing {name} "
                                f"0x{index:04X}:{sub} = {value} failed: {exc}") from exc
@@ -137,12 +138,24 @@ class DriveAxis:
                                f"reads back {back}, wrote {value}")
         report.read_back[name] = back
 
+    def _retrying(self, action: Callable[[], Any]) -> Any:
+        """An SDO transfer, repeated after a timeout: one lost frame must not fail bring-up."""
+        for attempt in range(SDO_ATTEMPTS):
+            try:
+                return action()
+            except SdoCommunicationError:
+                if attempt == SDO_ATTEMPTS - 1:
+                    raise
+                log.warning("axis.sdo_retry", node=self.node_id, attempt=attempt + 1)
+        raise AssertionError("unreachable")
+
     def _var(self, index: int, sub: int) -> SdoVariable:
         obj = self.node.sdo[index]
         return obj if isinstance(obj, SdoVariable) else obj[sub]
 
     def _read(self, index: int, sub: int = 0) -> int:
-        return int(self._var(index, sub).raw)
+        var = self._var(index, sub)
+        return int(self._retrying(lambda: var.raw))
 
     # ----------------------------------------------------------------------- bring-up
     def configure(self) -> BringUpReport:
@@ -203,7 +216,7 @@ class DriveAxis:
             else:
                 raise BringUpError(f"node {self.node_id} ({self.cfg.name}): mode {self.drives.mode}"
                                    f" not supported (0x6502 = 0x{supported:X})")
-        self.node.sdo[0x6060].raw = mode
+        self._retrying(lambda: setattr(self.node.sdo[0x6060], "raw", mode))
         shown = self._read(0x6061)
         if shown != mode:
             raise BringUpError(f"node {self.node_id} ({self.cfg.name}): mode display 0x6061 = "
@@ -213,8 +226,8 @@ class DriveAxis:
     def _map_pdos(self, report: BringUpReport) -> None:
         """RPDO1 = controlword + target, TPDO1 = statusword + position, all others off."""
         rpdo, tpdo = self.node.rpdo, self.node.tpdo
-        rpdo.read()
-        tpdo.read()
+        self._retrying(rpdo.read)
+        self._retrying(tpdo.read)
         for pdos, cob_base, (first, second) in (
                 (rpdo, 0x200, (0x6040, 0x607A)), (tpdo, 0x180, (0x6041, 0x6064))):
             for num, pdo in pdos.map.items():
@@ -227,7 +240,7 @@ class DriveAxis:
                     pdo.enabled = True
                 else:
                     pdo.enabled = False
-            pdos.save()
+            self._retrying(pdos.save)
         self._verify_pdos(report)
         self._cw_var, self._target_var = rpdo[1].map[0], rpdo[1].map[1]
         self._sw_var, self._pos_var = tpdo[1].map[0], tpdo[1].map[1]
@@ -264,19 +277,29 @@ class DriveAxis:
         return None if self.last_heartbeat is None else now - self.last_heartbeat
 
 
-def bring_up(network: canopen.Network, axes: list[DriveAxis], boot_timeout_s: float = 3.0
-             ) -> list[BringUpReport]:
-    """Reset, configure (in parallel, one worker per node) and start every drive."""
+def bring_up(network: canopen.Network, axes: list[DriveAxis], boot_timeout_s: float = 3.0,
+             attempts: int = 3) -> list[BringUpReport]:
+    """Reset, configure (in parallel, one worker per node) and start every drive.
+
+    NMT reset communication goes again to a node whose boot-up did not come (a lost frame
+    must not fail the start); after ``attempts`` the missing node is named.
+    """
     for axis in axes:
         axis.booted.clear()
     network.nmt.send_command(NMT_RESET_COMMUNICATION)
-    deadline = time.monotonic() + boot_timeout_s
-    for axis in axes:
-        if not axis.booted.wait(max(0.0, deadline - time.monotonic())):
-            raise BringUpError(f"node {axis.node_id} ({axis.cfg.name}) sent no boot-up within "
+    for attempt in range(1, attempts + 1):
+        deadline = time.monotonic() + boot_timeout_s / attempts
+        missing = [a for a in axes if not a.booted.wait(max(0.0, deadline - time.monotonic()))]
+        if not missing:
+            break
+        if attempt == attempts:
+            a = missing[0]
+            raise BringUpError(f"node {a.node_id} ({a.cfg.name}) sent no boot-up within "
                                f"{boot_timeout_s} s of NMT reset communication: powered? wired?")
+        for a in missing:
+            log.warning("axis.no_bootup_retry", node=a.node_id, attempt=attempt)
+            a.node.nmt.send_command(NMT_RESET_COMMUNICATION)
     with ThreadPoolExecutor(max_workers=len(axes), thread_name_prefix="bringup") as pool:
         reports = list(pool.map(lambda a: a.configure(), axes))
     network.nmt.send_command(NMT_START)
     return reports
-

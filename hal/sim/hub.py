@@ -14,9 +14,11 @@ Semantics:
 * Forwarding to a client starts ``forward_delay`` seconds (50 ms) after its
   rawmode ack.  python-can's handshake compares one whole ``recv(256)`` with
   ``"< ok >"``, so a frame must never share a TCP read with that ack.  Frames
-  sent during the delay are *dropped* for that client, like a node joining a
-  real bus late.  Use :meth:`CanHub.forwarding_clients` or
-  :meth:`CanHub.wait_for_forwarding` instead of sleeping.
+  sent during the delay are *held* and written when forwarding starts (up to
+  ``_MAX_HELD`` frames), so a client that talks at once (a daemon sending NMT
+  reset right after connecting) still hears the answers.
+  :meth:`CanHub.forwarding_clients` / :meth:`CanHub.wait_for_forwarding` tell
+  when a client receives live.
 * Bus load is accounted per channel with worst-case stuffed frame lengths over
   a sliding 1 s window.  ``frames_total`` counts every frame put on the bus,
   dropped ones included (a lost frame still occupied the wire).
@@ -47,6 +49,7 @@ log = logging.getLogger(__name__)
 LOOPBACK_HOST = "127.0.0.1"
 LOAD_WINDOW_S = 1.0
 _MAX_COMMAND_BYTES = 1024
+_MAX_HELD = 10_000
 _READ_CHUNK = 65536
 _STD_ID_MAX = 0x7FF
 _EXT_ID_MAX = 0x1FFFFFFF
@@ -78,6 +81,7 @@ class _Client:
     rawmode: bool = False
     forwarding: bool = False
     forward_timer: asyncio.TimerHandle | None = None
+    held: list[bytes] = field(default_factory=list)   # frames waiting for forwarding
 
 
 @dataclass(eq=False)
@@ -373,9 +377,13 @@ class CanHub:
     def _enable_forwarding(self, client: _Client) -> None:
         client.forward_timer = None
         with self._changed:
-            if client in self._clients:
-                client.forwarding = True
-                self._changed.notify_all()
+            if client not in self._clients:
+                return
+            client.forwarding = True
+            held, client.held = client.held, []
+            self._changed.notify_all()
+        for line in held:
+            self._deliver(client, line)
 
     def _cmd_send(self, client: _Client, args: list[str]) -> None:
         if client.channel is None:
@@ -405,6 +413,9 @@ class CanHub:
                 chan.frames_dropped += 1
                 return
             receivers = [c for c in chan.clients if c.forwarding and c is not sender]
+            for c in chan.clients:
+                if c.rawmode and not c.forwarding and c is not sender and len(c.held) < _MAX_HELD:
+                    c.held.append(line)
             ports = [p for p in chan.ports if p is not sender]
         for receiver in receivers:
             self._deliver(receiver, line)

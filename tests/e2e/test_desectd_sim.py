@@ -97,7 +97,7 @@ def test_drive_fault_through_the_api(daemon_sim) -> None:
     assert info["error_code"] == 0x2310 and info["error_register"] & 0x02   # current bit
     with pytest.raises(ApiError):
         daemon_sim.call("enable")
-    assert daemon_sim.call("reset") == {"state": "DISABLED"}
+    assert daemon_sim.call("reset") == {"state": "DISABLED"}, daemon_sim.call("status")["faults"]
     assert daemon_sim.call("enable") == {"state": "ENABLED"}
 
 

@@ -34,9 +34,9 @@ def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
         daemon.call("jog", {"axis": "translation", "counts": 600000})
         with ApiClient(ready["control_socket"]) as simctl:
             moving = False
-            for _ in range(200):
+            for _ in range(5000):                        # until the slider is under way
                 drive = simctl.call("sim.info")["drives"]["6"]
-                if drive["position"] > 20000:
+                if drive["velocity"] > 1000:
                     moving = True
                     break
             assert moving, drive
@@ -53,7 +53,8 @@ def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
             assert stopped is not None, info
             final = info["6"]["position"]
             assert final < 600000                         # the move did not run to its end
-            consumer_s = 0.250
+            from daemon.config import load_config
+            consumer_s = load_config(cfg).bus.consumer_heartbeat_ms / 1000.0
             assert stopped < consumer_s + 1.0, stopped    # heartbeat timeout + ramp, generous
             assert info["6"]["error_code"] == 0x8130      # the drive saw the heartbeat loss
     finally:

@@ -347,8 +347,8 @@ def test_garbage_gets_errors_and_bus_keeps_working(hub: CanHub, make_bus) -> Non
         raw.close()
 
 
-def test_frames_sent_during_forward_delay_are_dropped_for_the_newcomer() -> None:
-    hub = CanHub(forward_delay=60.0)
+def test_frames_sent_during_forward_delay_are_held_for_the_newcomer() -> None:
+    hub = CanHub(forward_delay=0.3)
     hub.start_in_thread()
     try:
         late = RawClient(hub.port)
@@ -356,11 +356,13 @@ def test_frames_sent_during_forward_delay_are_dropped_for_the_newcomer() -> None
         assert late.command("< rawmode >") == "< ok >"
         sender = RawClient(hub.port)
         assert sender.command("< open x >") == "< ok >"
-        sender.send(b"< send 123 0  >")
+        sender.send(b"< send 123 1 ab >")
         assert wait_until(lambda: hub.stats("x")["frames_total"] == 1)
-        assert hub.forwarding_clients("x") == 0
-        # No frame was queued for the newcomer: its next message is this echo.
-        assert late.command("< echo >") == "< echo >"
+        assert hub.forwarding_clients("x") == 0          # still inside the handshake guard
+        assert hub.wait_for_forwarding("x", 1, WAIT_S)
+        # The frame sent during the delay arrives once forwarding starts, not lost.
+        frame = late.command("< echo >")
+        assert frame.startswith("< frame 123 ") and frame.endswith(" AB >"), frame
         late.close()
         sender.close()
         assert wait_until(lambda: hub.stats("x")["clients"] == 0)
