@@ -32,6 +32,7 @@ log = structlog.get_logger(__name__)
 MODE_PP = 1
 STANDSTILL_CYCLES = 5          # position unchanged this many cycles = standstill
 RECOVERY_EVERY = 25            # cycles between recovery attempts while a reset is pending
+BUS_LOST_S = 1.0               # sends failing this long = the bus is gone
 NMT_OPERATIONAL, NMT_START = 5, 0x01
 
 
@@ -114,8 +115,11 @@ class Robot:
     def __init__(self, config: Config, network: canopen.Network, drives: list[DriveAxis],
                  on_change: Callable[[], None] | None = None,
                  on_healthy_cycle: Callable[[], None] | None = None,
-                 produces_sync: bool = True) -> None:
+                 produces_sync: bool = True,
+                 on_bus_lost: Callable[[str], None] | None = None) -> None:
         self.config = config
+        self._on_bus_lost = on_bus_lost or (lambda reason: None)
+        self._bus_error_since: float | None = None
         self.produces_sync = produces_sync      # False: the SYNC comes from the kernel/bus
         self.network = network
         self.axes = [AxisRuntime(d, d.cfg) for d in drives]
@@ -270,9 +274,15 @@ class Robot:
             if tick.index % self._heartbeat_every == 0:
                 self.network.send_message(self._master_hb_id, [0x05])   # our own heartbeat
         except (can.CanError, OSError) as exc:
-            # The bus is gone (adapter unplugged, hub closed): latch, keep cycling, retry.
+            # The bus is gone (adapter unplugged, hub closed): latch, keep trying a while,
+            # then report it lost: the service exits and systemd restarts it cleanly.
             self.fault("bus_error", f"CAN bus error: {exc}")
+            now = time.monotonic()
+            self._bus_error_since = self._bus_error_since or now
+            if now - self._bus_error_since > BUS_LOST_S:
+                self._on_bus_lost(str(exc))
             return
+        self._bus_error_since = None
         if now - self._last_rx_time < 1.0 and tick.overrun_streak < 3:
             self._on_healthy_cycle()        # feeds the systemd watchdog
 

@@ -74,6 +74,7 @@ class Daemon:
         self._last_watchdog = 0.0
         self.started_at = time.monotonic()
         self.bringup_s: float | None = None
+        self._exit_code = 0
 
     # ----------------------------------------------------------------------- lifecycle
     async def start(self) -> None:
@@ -92,7 +93,8 @@ class Daemon:
                  nodes=[{"node": r.node_id, "mode": r.mode, **r.identity} for r in reports])
         self.robot = Robot(self.config, self.network, drives, on_change=self._signal_change,
                            on_healthy_cycle=self._feed_watchdog,
-                           produces_sync=self.config.sync_source == "cycle")
+                           produces_sync=self.config.sync_source == "cycle",
+                           on_bus_lost=self._bus_lost)
         self.cycle = make_cycle(self.config, self.network, self.robot)
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         gc.collect()
@@ -121,10 +123,17 @@ class Daemon:
         for task in tasks:
             task.cancel()
         await self.shutdown()
-        return 0
+        return self._exit_code
 
     def request_stop(self) -> None:
         self._stop.set()
+
+    def _bus_lost(self, reason: str) -> None:
+        """Cycle thread: the CAN bus stayed unusable; stop with an error exit code."""
+        if self._loop is not None and self._exit_code == 0:
+            self._exit_code = 1
+            log.error("desectd.bus_lost", reason=reason)
+            self._loop.call_soon_threadsafe(self._stop.set)
 
     async def shutdown(self) -> None:
         """Stop motion and disable the axes, then close everything. Safe to call twice."""

@@ -116,9 +116,12 @@ def test_subscribe_pushes_state_changes(daemon_sim) -> None:
 def test_sigterm_disables_and_exits_zero(workdir) -> None:
     from tests.e2e.conftest import start_daemon
     d = start_daemon(["--sim"], workdir)
-    d.call("reset")
-    d.call("enable")
-    assert d.stop() == 0
+    try:
+        d.call("reset")
+        d.call("enable")
+    finally:
+        rc = d.stop()
+    assert rc == 0
     events = log_events(d.log)
     names = [e.get("event") for e in events]
     assert "desectd.stopped" in names

@@ -17,6 +17,7 @@ def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
     sim = subprocess.Popen([sys.executable, "-m", "hal.sim", "--control-socket",
                             f"{workdir}/sim.sock"], cwd=ROOT, stdout=subprocess.PIPE,
                            stderr=subprocess.DEVNULL, text=True)
+    daemon = None
     try:
         ready = None
         for line in sim.stdout:                          # structured logs, then the ready line
@@ -58,5 +59,30 @@ def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
             assert stopped < consumer_s + 1.0, stopped    # heartbeat timeout + ramp, generous
             assert info["6"]["error_code"] == 0x8130      # the drive saw the heartbeat loss
     finally:
+        if daemon is not None and daemon.proc.poll() is None:
+            daemon.proc.kill()
         sim.terminate()
         sim.wait(10)
+
+
+def test_daemon_exits_with_an_error_when_the_bus_goes_away(workdir) -> None:
+    """The simulator (and its hub) dies: the daemon latches a bus error and exits 1."""
+    sim = subprocess.Popen([sys.executable, "-m", "hal.sim"], cwd=ROOT, stdout=subprocess.PIPE,
+                           stderr=subprocess.DEVNULL, text=True)
+    daemon = None
+    try:
+        ready = next(json.loads(line) for line in sim.stdout if '"sim.ready"' in line)
+        text = (ROOT / "config" / "sim.toml").read_text()
+        cfg = Path(workdir) / "hw.toml"
+        cfg.write_text(re.sub(r"(?m)^port = 0 .*$",
+                              f"port = {ready['can_endpoint']['port']}", text))
+        daemon = start_daemon(["--config", str(cfg)], workdir)
+        sim.kill()
+        sim.wait(10)
+        assert daemon.proc.wait(30) == 1
+        assert "desectd.bus_lost" in daemon.log.read_text()
+    finally:
+        if daemon is not None and daemon.proc.poll() is None:
+            daemon.proc.kill()
+        if sim.poll() is None:
+            sim.kill()

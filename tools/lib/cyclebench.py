@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from daemon.client import ApiClient
+from daemon.client import ApiClient, ApiError
 from daemon.cycle import _sleep_until
 
 
@@ -63,8 +63,11 @@ def run_cycle_bench(client: ApiClient, seconds: float, jog: bool = True) -> dict
     bus_load = []
     while time.monotonic() - start < seconds:
         if jog:      # keep two sliders moving back and forth, as during teleoperation
-            client.call("jog", {"axis": "prox_0", "counts": direction * 45056, "wait": True})
-            client.call("jog", {"axis": "dist_45", "counts": direction * 45056, "wait": True})
+            try:
+                client.call("jog", {"axis": "prox_0", "counts": direction * 45056, "wait": True})
+                client.call("jog", {"axis": "dist_45", "counts": direction * 45056, "wait": True})
+            except ApiError:
+                jog = False                  # a fault latched: keep measuring, report it
             direction = -direction
         else:
             client.call("status")
@@ -85,6 +88,7 @@ def run_cycle_bench(client: ApiClient, seconds: float, jog: bool = True) -> dict
         "cycle_period_max_us": loop["period_max_us"],
         "cycle_body_p99_us": loop["body_p99_us"],
         "cycle_faults": len(final["faults"]),
+        "cycle_fault_messages": [f["message"] for f in final["faults"]],
         "bringup_s": status["bringup_s"],
         "enable_s": enable_s,
         "power_on_to_enabled_s": (status["bringup_s"] or 0.0) + enable_s,
