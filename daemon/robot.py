@@ -12,7 +12,6 @@ motion always needs a further explicit ``enable``.
 from __future__ import annotations
 
 import enum
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -22,6 +21,7 @@ import can
 import canopen
 import structlog
 
+from controllers.profile import step_towards
 from daemon.config import AxisConfig, Config
 from daemon.cycle import Tick
 from hal.axes import DriveAxis
@@ -71,16 +71,8 @@ class Trapezoid:
         self.vmax, self.amax = vmax, amax
 
     def step(self, dt: float) -> float:
-        error = self.goal - self.position
-        if error == 0.0 and self.velocity == 0.0:
-            return self.position
-        v_stop = math.sqrt(2.0 * self.amax * abs(error))
-        v_want = math.copysign(min(self.vmax, v_stop, abs(error) / dt), error)
-        dv = max(-self.amax * dt, min(self.amax * dt, v_want - self.velocity))
-        self.velocity += dv
-        self.position += self.velocity * dt
-        if (self.goal - self.position) * error <= 0.0:
-            self.position, self.velocity = self.goal, 0.0
+        self.position, self.velocity = step_towards(self.position, self.velocity, self.goal,
+                                                    self.vmax, self.amax, dt)
         return self.position
 
     def hold(self, position: float) -> None:

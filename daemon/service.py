@@ -337,14 +337,7 @@ class Daemon:
     async def _api_sim_fault(self, params: Any) -> dict[str, Any]:
         if self.sim is None:
             raise app_error(ERR_NOT_SIM, "sim.fault is only available in sim mode")
-        kind = require(params, "kind", str)
-        rest = {k: v for k, v in params.items() if k != "kind"}
-        try:
-            return await self.sim.fault(kind, rest)
-        except RpcError:
-            raise
-        except ValueError as exc:
-            raise invalid_params(str(exc)) from None
+        return await self.sim.fault(params)
 
     async def _api_reset_stats(self, params: Any) -> dict[str, Any]:
         assert self.cycle is not None

@@ -29,7 +29,7 @@ ORPHAN_EXIT_S = 10.0
 class SimLink(Protocol):
     endpoint: dict[str, Any]
 
-    async def fault(self, kind: str, params: dict[str, Any]) -> dict[str, Any]: ...
+    async def fault(self, params: Any) -> dict[str, Any]: ...
 
     async def clear(self) -> dict[str, Any]: ...
 
@@ -84,8 +84,8 @@ class SimProcess:
             raise RpcError(reply["error"]["code"], reply["error"]["message"])
         return reply["result"]
 
-    async def fault(self, kind: str, params: dict[str, Any]) -> dict[str, Any]:
-        return await self._call("sim.fault", {"kind": kind, **params})
+    async def fault(self, params: Any) -> dict[str, Any]:
+        return await self._call("sim.fault", params)
 
     async def clear(self) -> dict[str, Any]:
         return await self._call("sim.clear")
@@ -114,9 +114,9 @@ class LocalSim:
         self._sim = simulator
         self.endpoint = endpoint
 
-    async def fault(self, kind: str, params: dict[str, Any]) -> dict[str, Any]:
+    async def fault(self, params: Any) -> dict[str, Any]:
         try:
-            return self._sim.inject(kind, params)
+            return self._sim.inject_request(params)
         except ValueError as exc:
             raise invalid_params(str(exc)) from None
 

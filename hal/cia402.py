@@ -77,10 +77,15 @@ class Goal(enum.Enum):
 
 
 def decode(statusword: int) -> State:
+    """The CiA 402 state; a pattern outside the standard's table reads as not ready.
+
+    A drive reporting an invalid combination must not be driven: NOT READY maps to
+    "disable voltage" for every goal.
+    """
     for mask, value, state in _SW_PATTERNS:
         if statusword & mask == value:
             return state
-    raise AssertionError("unreachable: the patterns cover every statusword")  # pragma: no cover
+    return State.NOT_READY_TO_SWITCH_ON
 
 
 def describe_statusword(statusword: int) -> str:

@@ -18,7 +18,7 @@ from typing import Any
 
 import structlog
 
-from daemon.api import ApiServer, invalid_params, require
+from daemon.api import ApiServer, invalid_params
 from daemon.config import ConfigError, default_sim_config_path, load_config
 from daemon.logs import configure_logging
 from hal.sim.hub import CanHub
@@ -72,11 +72,9 @@ class SimService:
         await self.hub.stop()
 
     async def _fault(self, params: Any) -> dict[str, Any]:
-        kind = require(params, "kind", str)
-        rest = {k: v for k, v in params.items() if k != "kind"}
         assert self.sim is not None
         try:
-            return self.sim.inject(kind, rest)
+            return self.sim.inject_request(params)
         except ValueError as exc:
             raise invalid_params(str(exc)) from None
 

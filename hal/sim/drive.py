@@ -40,7 +40,18 @@ _SW_BITS = {
 _POWERED = (State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED,
             State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE)
 EMCY_HEARTBEAT, EMCY_FOLLOWING_ERROR, EMCY_OVERCURRENT = 0x8130, 0x8611, 0x2310
-_ERR_REG_BIT = {0x2: 0x02, 0x3: 0x04, 0x4: 0x08, 0x8: 0x10}   # code class → 0x1001 bit
+_ERR_REG_BIT = {0x2: 0x02, 0x3: 0x04, 0x4: 0x08}   # code class → 0x1001 bit
+
+
+def _error_register_bit(code: int) -> int:
+    """0x1001 bit for an error code: 0x81xx/0x82xx communication, other 0x8xxx profile."""
+    if code >> 8 in (0x81, 0x82):
+        return 0x10
+    if code >> 12 == 0x8:
+        return 0x20
+    if code >= 0xF000:
+        return 0x80
+    return _ERR_REG_BIT.get(code >> 12, 0)
 
 
 @dataclass
@@ -49,6 +60,7 @@ class _PdoMap:
     trans_type: int
     entries: list[tuple[int, int, ODVariable]]   # (index, subindex, od variable)
     sync_count: int = 0
+    last_sent: bytes | None = None               # transmission type 0 sends on change
 
 
 @dataclass
@@ -143,7 +155,8 @@ class SimDrive:
     def _on_sdo_request(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self.silent or self.nmt_state == NMT_STOPPED:
             return
-        self.node.sdo.on_request(can_id, data, timestamp)
+        with self._lock:              # its write callbacks change what the drive clock steps
+            self.node.sdo.on_request(can_id, data, timestamp)
 
     def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if not self.silent:
@@ -170,7 +183,13 @@ class SimDrive:
             pending, self._pending_rpdo = self._pending_rpdo, {}
             frames = []
             for pdo in self._tpdo_maps:                 # sampled at SYNC, before new commands
-                if not 1 <= pdo.trans_type <= 240:
+                if pdo.trans_type == 0:                  # acyclic synchronous: on change
+                    payload = self._encode_tpdo(pdo)
+                    if payload != pdo.last_sent:
+                        pdo.last_sent = payload
+                        frames.append((pdo.cob_id, payload))
+                    continue
+                if pdo.trans_type > 240:
                     continue
                 pdo.sync_count += 1
                 if pdo.sync_count >= pdo.trans_type:
@@ -315,7 +334,7 @@ class SimDrive:
 
     def _set_mode(self, mode: int) -> None:
         supported = self._raw(0x6502, 0)
-        bit = {1: 0, 3: 2, 6: 5, 7: 6, 8: 7, 9: 8, 10: 9}.get(mode)
+        bit = {MODE_PP: 0, MODE_CSP: 7}.get(mode)      # the modes this simulation implements
         if bit is None or not supported >> bit & 1:
             raise SdoAbortedError(0x06090030)     # value range of parameter exceeded
         self.mode = mode
@@ -355,6 +374,7 @@ class SimDrive:
             if rising & 0x80 and not self._fault_active():
                 self.state = State.SWITCH_ON_DISABLED           # 15
                 self.fault = None
+                self.following_error_since = None
                 self.error_code = 0
                 self.error_register = 0
                 self.node.emcy.reset()
@@ -425,7 +445,7 @@ class SimDrive:
     # ----------------------------------------------------------------------- faults
     def _emcy(self, code: int, keep_state: bool = False) -> None:
         self.error_code = code
-        self.error_register |= 0x01 | _ERR_REG_BIT.get(code >> 12, 0x80 if code >= 0xF000 else 0)
+        self.error_register |= 0x01 | _error_register_bit(code)
         self.error_history.insert(0, code)
         del self.error_history[8:]
         if self.nmt_state != NMT_STOPPED and not self.silent:

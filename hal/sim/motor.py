@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from controllers.profile import step_towards
+
 
 @dataclass
 class AxisMotor:
@@ -22,19 +24,10 @@ class AxisMotor:
     def track(self, target: float, dt: float, v_limit: float | None = None,
               a_limit: float | None = None) -> None:
         """Move towards ``target`` for ``dt`` seconds without overshooting it."""
-        if dt <= 0.0:
-            return
         vmax = min(self.max_velocity, v_limit) if v_limit else self.max_velocity
         amax = min(self.max_acceleration, a_limit) if a_limit else self.max_acceleration
-        error = target - self.position
-        # Fastest velocity that still stops at the target with amax, reached within this step.
-        v_stop = math.sqrt(2.0 * amax * abs(error))
-        v_want = math.copysign(min(vmax, v_stop, abs(error) / dt), error)
-        dv = max(-amax * dt, min(amax * dt, v_want - self.velocity))
-        self.velocity += dv
-        self.position += self.velocity * dt
-        if (target - self.position) * error < 0.0:   # crossed the target: land on it
-            self.position, self.velocity = target, 0.0
+        self.position, self.velocity = step_towards(self.position, self.velocity, target,
+                                                    vmax, amax, dt)
 
     def decelerate(self, decel: float, dt: float) -> None:
         """Ramp the velocity to zero with ``decel`` (quick stop / halt)."""

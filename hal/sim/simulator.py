@@ -143,7 +143,8 @@ class Simulator:
         self._tick_period = 1.0 / tick_hz
         self.lock = threading.RLock()
         self.network = canopen.Network()
-        self.network.NOTIFIER_SHUTDOWN_TIMEOUT = 1.0
+        self.network.NOTIFIER_SHUTDOWN_TIMEOUT = 0.2
+        self.network.NOTIFIER_CYCLE = 0.1      # stop() then takes 0.1 s, not 1 s
         self.drives: dict[int, SimDrive] = {}
         self._stop = threading.Event()
         self._clock_thread: threading.Thread | None = None
@@ -189,6 +190,13 @@ class Simulator:
                     drive.tick(dt)
 
     # ----------------------------------------------------------------------- faults
+    def inject_request(self, params: Any) -> dict[str, Any]:
+        """``sim.fault`` params as they came over an API: ``{"kind": ..., ...}``."""
+        if not isinstance(params, dict) or not isinstance(params.get("kind"), str):
+            raise ValueError("params must be an object with a string 'kind'")
+        rest = {k: v for k, v in params.items() if k != "kind"}
+        return self.inject(params["kind"], rest)
+
     def inject(self, kind: str, params: dict[str, Any]) -> dict[str, Any]:
         """Inject one fault; raises ValueError with a clear message on bad input."""
         if kind == "drive_fault":

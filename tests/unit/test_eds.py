@@ -149,9 +149,9 @@ def test_identity_and_profile(eds_path: Path) -> None:
     assert _default(od, 0x1018, 2) == info.product_number
     assert _default(od, 0x1018, 3) == info.revision_number
     modes = _default(od, 0x6502)
-    assert modes == 0xE5
+    assert modes == 0x81          # what the simulation implements: PP and CSP
     assert isinstance(modes, int)
-    for bit in (0, 2, 5, 6, 7):  # PP, PV, HM, IP, CSP
+    for bit in (0, 7):  # PP, CSP
         assert modes & (1 << bit)
 
 
