@@ -278,12 +278,32 @@ class ApiServer:
         self._server: asyncio.AbstractServer | None = None
         self._socket_inode: int | None = None
         self._conns: dict[Connection, asyncio.Task[Any]] = {}
+        self._conn_waiters: list[asyncio.Future[None]] = []
         self._next_conn_id = 0
 
     @property
     def connections(self) -> int:
         """Number of currently connected clients."""
         return len(self._conns)
+
+    def _connections_changed(self) -> None:
+        waiters, self._conn_waiters = self._conn_waiters, []
+        for fut in waiters:
+            if not fut.done():
+                fut.set_result(None)
+
+    async def wait_connections(self, predicate: Callable[[int], bool], timeout: float) -> bool:
+        """Wait until ``predicate(connections)`` holds, re-checked on every connect/close."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while not predicate(len(self._conns)):
+            fut: asyncio.Future[None] = loop.create_future()
+            self._conn_waiters.append(fut)
+            try:
+                await asyncio.wait_for(fut, max(0.0, deadline - loop.time()))
+            except asyncio.TimeoutError:
+                return predicate(len(self._conns))
+        return True
 
     def register(self, name: str, handler: Handler, *, pass_connection: bool = False) -> None:
         """Expose ``handler`` as method ``name``.
@@ -366,6 +386,7 @@ class ApiServer:
         self._next_conn_id += 1
         conn = Connection(self._next_conn_id, writer, self._max_queued_messages, self._max_queued_bytes)
         self._conns[conn] = asyncio.current_task()  # type: ignore[assignment]
+        self._connections_changed()
         log.debug("api client connected", conn=conn.id, clients=len(self._conns))
         try:
             await self._read_requests(conn, reader)
@@ -381,6 +402,7 @@ class ApiServer:
         finally:
             await asyncio.gather(conn._write_task, return_exceptions=True)
             del self._conns[conn]
+            self._connections_changed()
             log.debug("api client disconnected", conn=conn.id, clients=len(self._conns))
 
     async def _read_requests(self, conn: Connection, reader: asyncio.StreamReader) -> None:

@@ -17,7 +17,7 @@ from typing import Any
 import canopen
 import structlog
 
-from daemon.api import ApiServer, RpcError, app_error, invalid_params, require
+from daemon.api import ApiServer, app_error, invalid_params, require
 from daemon.config import Config
 from daemon.cycle import BusSyncClock, CycleThread
 from daemon.notify import SystemdNotifier

@@ -133,7 +133,7 @@ class CanHub:
         self._clients: set[_Client] = set()
         self._tasks: set[asyncio.Task[None]] = set()
         # Guards channel/client state: stats() and friends run on other threads.
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._changed = threading.Condition(self._lock)
         self._thread: HubThread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -219,6 +219,20 @@ class CanHub:
             return self._changed.wait_for(
                 lambda: self._forwarding_locked(channel) >= count, timeout
             )
+
+    def wait_until(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        """Block until ``predicate()`` holds, re-checked on every frame and client change.
+
+        ``predicate`` may call :meth:`stats` and friends (the lock is re-entrant for them).
+        """
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while not predicate():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._changed.wait(left)
+            return True
 
     def stats(self, channel: str) -> dict[str, Any]:
         """Traffic counters for one channel; an unknown channel reads as idle."""
@@ -409,6 +423,7 @@ class CanHub:
             chan.window.append((now, bits))
             chan.window_bits += bits
             chan.prune(now)
+            self._changed.notify_all()             # stats waiters (tests, tools)
             if chan.drop_probability > 0.0 and chan.rng.random() < chan.drop_probability:
                 chan.frames_dropped += 1
                 return

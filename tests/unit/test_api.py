@@ -9,7 +9,7 @@ import shutil
 import socket
 import stat
 import tempfile
-from collections.abc import Callable, Coroutine, Iterator
+from collections.abc import Coroutine, Iterator
 from typing import Any
 
 import pytest
@@ -41,12 +41,6 @@ def run(coro: Coroutine[Any, Any, Any]) -> None:
             Client.opened.clear()
 
     asyncio.run(wrapper())
-
-
-async def wait_until(predicate: Callable[[], bool]) -> None:
-    """For state that has no event to await (e.g. connection bookkeeping)."""
-    while not predicate():
-        await asyncio.sleep(0.001)
 
 
 class Client:
@@ -160,7 +154,7 @@ def test_valid_calls(sock_path: str) -> None:
             assert await client.call("echo", {}, req_id=1.5) == {"jsonrpc": "2.0", "id": 1.5, "result": {}}
             assert server.connections == 1
             await client.close()
-            await wait_until(lambda: server.connections == 0)
+            assert await server.wait_connections(lambda n: n == 0, 5.0)
 
     run(body())
 
@@ -322,7 +316,7 @@ def test_oversized_line_closes_only_that_connection(sock_path: str) -> None:
             assert (await other.call("echo", ["after"]))["result"] == ["after"]
             fresh = await Client.connect(sock_path)
             assert (await fresh.call("echo", ["fresh"]))["result"] == ["fresh"]
-            await wait_until(lambda: server.connections == 2)
+            assert await server.wait_connections(lambda n: n == 2, 5.0)
 
     run(body())
 
@@ -455,7 +449,7 @@ def test_slow_consumer_is_dropped(sock_path: str, limits: dict[str, int]) -> Non
             assert any(entry["event"] == "dropping slow api client" for entry in logs)
             await lagging.expect_closed()
             assert (await other.call("echo", ["alive"]))["result"] == ["alive"]
-            await wait_until(lambda: server.connections == 1)
+            assert await server.wait_connections(lambda n: n == 1, 5.0)
 
     run(body())
 

@@ -7,7 +7,6 @@ import logging
 import random
 import socket
 import threading
-import time
 from collections.abc import Callable, Iterator
 
 import can
@@ -22,14 +21,9 @@ pytestmark = pytest.mark.timeout(60)
 WAIT_S = 5.0
 
 
-def wait_until(condition: Callable[[], bool], timeout: float = WAIT_S) -> bool:
-    """Poll ``condition`` until true or the deadline passes (no blind sleeps)."""
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.002)
-    return True
+def wait_until(hub: CanHub, condition: Callable[[], bool], timeout: float = WAIT_S) -> bool:
+    """Wait for ``condition``, re-checked whenever the hub sees a frame or a client change."""
+    return hub.wait_until(condition, timeout)
 
 
 class FakeClock:
@@ -210,7 +204,7 @@ def test_bus_load_accounting_and_window() -> None:
             for i in range(count):
                 tx.send(_msg(0x100 + i, bytes(n), ext))
         total = sum(c for c, _, _ in plan)
-        assert wait_until(lambda: hub.stats("load")["frames_total"] == total)
+        assert wait_until(hub, lambda: hub.stats("load")["frames_total"] == total)
 
         stats = hub.stats("load")
         expected_bits = sum(c * frame_bits(n, ext) for c, n, ext in plan)
@@ -245,7 +239,7 @@ def test_drop_probability(hub: CanHub, make_bus) -> None:
     hub.set_drop_probability("x", 1.0)
     for i in range(20):
         a.send(_msg(0x200 + i, b"\x01", False))
-    assert wait_until(lambda: hub.stats("x")["frames_total"] == 20)
+    assert wait_until(hub, lambda: hub.stats("x")["frames_total"] == 20)
     assert hub.stats("x")["frames_dropped"] == 20
 
     hub.set_drop_probability("x", 0.0)
@@ -265,7 +259,7 @@ def test_partial_drop_is_seeded_and_shared_by_receivers(hub: CanHub, make_bus) -
     n = 200
     for i in range(n):
         a.send(_msg(0x400, i.to_bytes(2, "big"), False))
-    assert wait_until(lambda: hub.stats("p")["frames_total"] == n)
+    assert wait_until(hub, lambda: hub.stats("p")["frames_total"] == n)
     hub.set_drop_probability("p", 0.0)
     marker = _msg(0x7FE, b"", False)
     a.send(marker)
@@ -357,7 +351,7 @@ def test_frames_sent_during_forward_delay_are_held_for_the_newcomer() -> None:
         sender = RawClient(hub.port)
         assert sender.command("< open x >") == "< ok >"
         sender.send(b"< send 123 1 ab >")
-        assert wait_until(lambda: hub.stats("x")["frames_total"] == 1)
+        assert wait_until(hub, lambda: hub.stats("x")["frames_total"] == 1)
         assert hub.forwarding_clients("x") == 0          # still inside the handshake guard
         assert hub.wait_for_forwarding("x", 1, WAIT_S)
         # The frame sent during the delay arrives once forwarding starts, not lost.
@@ -365,7 +359,7 @@ def test_frames_sent_during_forward_delay_are_held_for_the_newcomer() -> None:
         assert frame.startswith("< frame 123 ") and frame.endswith(" AB >"), frame
         late.close()
         sender.close()
-        assert wait_until(lambda: hub.stats("x")["clients"] == 0)
+        assert wait_until(hub, lambda: hub.stats("x")["clients"] == 0)
     finally:
         hub.stop_in_thread()
 
@@ -375,10 +369,10 @@ def test_disconnected_client_is_removed(hub: CanHub, make_bus) -> None:
     assert hub.wait_for_forwarding("x", 2, WAIT_S)
     assert hub.stats("x")["clients"] == 2
     b.shutdown()
-    assert wait_until(lambda: hub.stats("x")["clients"] == 1)
+    assert wait_until(hub, lambda: hub.stats("x")["clients"] == 1)
     assert hub.forwarding_clients("x") == 1
     a.send(_msg(0x1, b"", False))  # sending with nobody listening is fine
-    assert wait_until(lambda: hub.stats("x")["frames_total"] == 1)
+    assert wait_until(hub, lambda: hub.stats("x")["frames_total"] == 1)
 
 
 def test_slow_client_is_disconnected_without_stalling_others(
@@ -416,11 +410,11 @@ def test_slow_client_is_disconnected_without_stalling_others(
         while hub.stats("s")["clients"] == 3 and sent < 100 * burst:
             blaster.send(b"< send 123 8 1 2 3 4 5 6 7 8 >" * burst)
             sent += burst
-            wait_until(lambda: hub.stats("s")["frames_total"] == sent)
+            wait_until(hub, lambda: hub.stats("s")["frames_total"] == sent)
         assert hub.stats("s")["clients"] == 2, "slow client was never disconnected"
         assert hub.forwarding_clients("s") == 1
         assert "slow reader" in caplog.text
-        assert wait_until(lambda: received[0] == sent, timeout=30), (received[0], sent)
+        assert wait_until(hub, lambda: received[0] == sent, timeout=30), (received[0], sent)
         stop_reading.set()
         reader.join(WAIT_S)
         for client in (slow, good, blaster):
