@@ -39,6 +39,7 @@ class CycleStats:
     rate_hz: float
     cycles: int
     overruns: int
+    missed_deadlines: int
     period_p50_us: float
     period_p99_us: float
     period_max_us: float
@@ -96,6 +97,7 @@ class CycleThread:
         self._bodies: deque[float] = deque(maxlen=STATS_WINDOW)
         self.cycles = 0
         self.overruns = 0
+        self.missed_deadlines = 0      # deadlines skipped after overruns (no cycle ran)
         self.consecutive_overruns = 0
         self.error: BaseException | None = None
         self._reset_pending = False
@@ -166,6 +168,7 @@ class CycleThread:
             if finished > t0 + k * period:
                 missed = int((finished - t0) // period) + 1 - k
                 self.overruns += 1
+                self.missed_deadlines += missed
                 self.consecutive_overruns += 1
                 k += missed
             else:
@@ -181,6 +184,7 @@ class CycleThread:
         self._periods.clear()
         self._bodies.clear()
         self.overruns = 0
+        self.missed_deadlines = 0
         self._reset_pending = True
 
     def stats(self) -> CycleStats:
@@ -188,6 +192,7 @@ class CycleThread:
         bodies = np.fromiter(self._bodies, dtype=float) * 1e6 if self._bodies else np.zeros(1)
         return CycleStats(
             rate_hz=1.0 / self.period_s, cycles=self.cycles, overruns=self.overruns,
+            missed_deadlines=self.missed_deadlines,
             period_p50_us=float(np.percentile(periods, 50)),
             period_p99_us=float(np.percentile(periods, 99)),
             period_max_us=float(periods.max()),

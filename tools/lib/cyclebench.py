@@ -83,6 +83,7 @@ def run_cycle_bench(client: ApiClient, seconds: float, jog: bool = True) -> dict
         "cycle_rate_hz": loop["rate_hz"],
         "cycle_cycles": loop["cycles"],
         "cycle_overruns": loop["overruns"],
+        "cycle_missed_deadlines": loop["missed_deadlines"],
         "cycle_period_p50_us": loop["period_p50_us"],
         "cycle_period_p99_us": loop["period_p99_us"],
         "cycle_period_max_us": loop["period_max_us"],
