@@ -9,7 +9,12 @@ fi
 # Reinstall only when pyproject.toml changed since the last install.
 stamp=".venv/.installed${extras:+-$extras}"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-  .venv/bin/python -m pip install -q --disable-pip-version-check -e ".${extras:+[$extras]}"
+  echo "installing into .venv (log: .venv/pip.log) ..."
+  if ! .venv/bin/python -m pip install --disable-pip-version-check -e ".${extras:+[$extras]}" \
+      >.venv/pip.log 2>&1; then
+    tail -n 30 .venv/pip.log
+    exit 1
+  fi
   touch "$stamp"
 fi
 # shellcheck disable=SC1091

@@ -19,9 +19,12 @@ summary() {
   desectctl --socket "$sock" status | python -c '
 import json, sys
 s = json.load(sys.stdin)
-print(f"state {s[\"state\"]}, {s[\"loop\"][\"rate_hz\"]:.0f} Hz, {s[\"loop\"][\"cycles\"]} cycles, period p99 {s[\"loop\"][\"period_p99_us\"]:.0f} us")
+loop = s["loop"]
+print("state %s, %.0f Hz, %d cycles, period p99 %.0f us"
+      % (s["state"], loop["rate_hz"], loop["cycles"], loop["period_p99_us"]))
 for a in s["axes"]:
-    print(f"  {a[\"name\"]:<12} node {a[\"node_id\"]}  {a[\"cia402_state\"]:<18} {a[\"position_counts\"]:>8} counts")'
+    print("  %-12s node %d  %-18s %8d counts"
+          % (a["name"], a["node_id"], a["cia402_state"], a["position_counts"]))'
 }
 echo "desectd --sim is up (pid $pid, log $run/desectd.log). It boots latched in ESTOP:"
 summary
