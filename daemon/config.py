@@ -98,6 +98,27 @@ class AxisConfig:
 
 
 @dataclass(frozen=True)
+class EstopConfig:
+    """The UDP pendant (CONTRACT.md: e-stop datagrams)."""
+
+    port: int = _spec(7701, lo=0, hi=65535, doc="0 = any free port (tests)")
+    bind: str = _spec("127.0.0.1")
+    key_file: str = _spec("", doc="64 hex chars; relative to this config file; "
+                                  "empty = no key: STOP works, BEAT/ARM! are rejected")
+    counter_file: str = _spec("", doc="last accepted counter; empty = "
+                                      "$STATE_DIRECTORY or ~/.local/state/desectbot")
+    heartbeat_timeout_ms: int = _spec(0, lo=0, hi=60_000, doc="0 = no pendant heartbeat")
+    reaction: Literal["quick_stop", "disable_voltage"] = _spec(
+        "quick_stop", doc="quick stop ramps down, then torque off at standstill; "
+                          "disable_voltage takes the torque off at once")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    estop: EstopConfig = _spec(factory=EstopConfig)
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """What ``desectd --sim`` asks of the simulator it starts."""
 
@@ -111,6 +132,7 @@ class Config:
     bus: BusConfig = _spec(factory=BusConfig)
     drives: DriveConfig = _spec(factory=DriveConfig)
     api: ApiConfig = _spec(factory=ApiConfig)
+    safety: SafetyConfig = _spec(factory=SafetyConfig)
     sim: SimConfig = _spec(factory=SimConfig)
     log_level: Literal["debug", "info", "warning", "error"] = _spec("info")
     source: str = field(default="<memory>", metadata={"internal": True})
@@ -118,6 +140,11 @@ class Config:
     @property
     def cycle_period_s(self) -> float:
         return 1.0 / self.bus.cycle_hz
+
+    def resolve(self, path: str) -> Path:
+        """A path from this file, relative to the folder the file is in."""
+        p = Path(path).expanduser()
+        return p if p.is_absolute() else Path(self.source).parent / p
 
     @property
     def sync_source(self) -> str:
@@ -218,6 +245,9 @@ def _check_consistency(cfg: Config, where: str) -> None:
                           f"bus.master_heartbeat_ms ({cfg.bus.master_heartbeat_ms})")
     if cfg.bus.node_heartbeat_timeout_ms <= cfg.bus.node_heartbeat_ms:
         raise ConfigError(f"{where}: bus.node_heartbeat_timeout_ms: must exceed bus.node_heartbeat_ms")
+    key_file = cfg.safety.estop.key_file
+    if key_file and not cfg.resolve(key_file).is_file():
+        raise ConfigError(f"{where}: safety.estop.key_file: {cfg.resolve(key_file)} does not exist")
     if cfg.bus.sync_source == "kernel" and cfg.bus.interface != "socketcan":
         raise ConfigError(f"{where}: bus.sync_source: 'kernel' needs interface 'socketcan'")
     if cfg.bus.tpdo_wait_us / 1000.0 >= period_ms:
@@ -255,4 +285,4 @@ def default_sim_config_path() -> Path:
 
 
 __all__ = ["ApiConfig", "AxisConfig", "BusConfig", "Config", "ConfigError", "DriveConfig",
-           "SimConfig", "load_config", "parse_config", "default_sim_config_path", "repo_root"]
+           "EstopConfig", "SafetyConfig", "SimConfig", "load_config", "parse_config", "default_sim_config_path", "repo_root"]

@@ -25,7 +25,8 @@ from controllers.profile import step_towards
 from daemon.config import AxisConfig, Config
 from daemon.cycle import Tick
 from hal.axes import DriveAxis
-from hal.cia402 import Goal, PpSetpoint, State, decode, describe_statusword, likely_cause
+from hal.cia402 import Cw, Goal, PpSetpoint, State, decode, describe_statusword, likely_cause
+from safety.estop import EstopLatch, StopPath
 
 log = structlog.get_logger(__name__)
 
@@ -112,6 +113,11 @@ class Robot:
         self.config = config
         self._on_bus_lost = on_bus_lost or (lambda reason: None)
         self._bus_error_since: float | None = None
+        estop_cfg = config.safety.estop
+        self.latch = EstopLatch(keyed=bool(estop_cfg.key_file))
+        self._stop_cw = Cw.QUICK_STOP if estop_cfg.reaction == "quick_stop" else Cw.DISABLE_VOLTAGE
+        self.send_lock = threading.Lock()       # one writer of the RPDOs at a time
+        self.stop_path = StopPath(self.latch, self._send_stop_all, self.send_lock)
         self.produces_sync = produces_sync      # False: the SYNC comes from the kernel/bus
         self.network = network
         self.axes = [AxisRuntime(d, d.cfg) for d in drives]
@@ -119,6 +125,7 @@ class Robot:
         self._lock = threading.Lock()
         self.state = RobotState.ESTOP
         self.faults: list[Fault] = [Fault("estop", "e-stop latched at boot: reset to continue")]
+        self._latched_trips = 0                 # latch trips already turned into ESTOP
         self._reset_requested = False
         self._reset_cycles = 0
         self._enable_deadline = 0.0
@@ -153,12 +160,24 @@ class Robot:
                 self._set_state(RobotState.DISABLED)
 
     def estop(self, reason: str) -> None:
-        """Latch ESTOP; the next cycle sends quick stop to every axis."""
-        with self._lock:
-            if self.state is not RobotState.ESTOP:
-                self.faults.append(Fault("estop", reason))
-                self._set_state(RobotState.ESTOP)
-                log.warning("robot.estop", reason=reason)
+        """Same as a pendant STOP: latch, quick-stop every axis now, from this thread."""
+        self.stop_path.stop(reason)
+
+    def _send_stop_all(self) -> None:
+        """The stop path's own bus writes (caller holds ``send_lock``), then a SYNC so the
+        synchronous RPDOs are applied now, not at the next cycle."""
+        for axis in self.axes:
+            axis.drive.send(self._stop_cw, axis.drive.position)
+        self.network.sync.transmit()
+
+    def _obey_latch(self) -> None:
+        """Cycle: a trip of the latch (any thread) becomes the ESTOP state here."""
+        if self.latch.trips != self._latched_trips and self.latch.tripped:
+            self._latched_trips = self.latch.trips
+            self.faults.append(Fault("estop", self.latch.reason))
+            log.warning("robot.estop", reason=self.latch.reason)
+            self._reset_requested = False
+            self._set_state(RobotState.ESTOP)
 
     def fault(self, code: str, message: str) -> None:
         with self._lock:
@@ -177,10 +196,12 @@ class Robot:
         return True
 
     def request_reset(self) -> None:
-        """Ask the cycle to clear the latch; see :meth:`reset_outcome` for the answer."""
+        """Ask the cycle to clear the latch once its causes are gone (see reset_blockers)."""
         with self._lock:
             if self.state not in (RobotState.ESTOP, RobotState.FAULT):
                 return
+            if self.latch.tripped and not self.latch.may_release():
+                raise CommandError("the e-stop is latched: release the pendant (ARM!) first")
             self._reset_requested = True
             self._reset_cycles = 0
 
@@ -259,10 +280,11 @@ class Robot:
             with self._lock:
                 self._check_inputs(now)
                 self._advance_state(now)
-                goal = self._axis_goal()
                 dt = 1.0 / self.config.bus.cycle_hz
-                for axis in self.axes:
-                    self._command_axis(axis, goal, dt)
+                with self.send_lock:                 # the latch is read under the send lock:
+                    goal = self._axis_goal()         # a stop cannot slip in between
+                    for axis in self.axes:
+                        self._command_axis(axis, goal, dt)
             if tick.index % self._heartbeat_every == 0:
                 self.network.send_message(self._master_hb_id, [0x05])   # our own heartbeat
         except (can.CanError, OSError) as exc:
@@ -338,11 +360,14 @@ class Robot:
         self._reset_cycles += 1
 
     def _advance_state(self, now: float) -> None:
+        self._obey_latch()
         if self._reset_requested:
             self._recover_drives()
             causes = self._causes_gone(now)
             if not causes and not any(a.drive.driver.resetting for a in self.axes):
                 self._reset_requested = False
+                self.latch.release()
+                self._latched_trips = self.latch.trips
                 self.faults.clear()
                 self.fault_info.clear()
                 self._set_state(RobotState.DISABLED)
@@ -366,6 +391,8 @@ class Robot:
         return "enable timed out: " + " | ".join(parts)
 
     def _axis_goal(self) -> Goal:
+        if self.latch.tripped:
+            return Goal.QUICK_STOP if self._stop_cw is Cw.QUICK_STOP else Goal.DISABLED
         if self.state in (RobotState.ENABLED, RobotState.ENABLING):
             return Goal.ENABLED
         if self.state is RobotState.DISABLED:

@@ -12,6 +12,7 @@ import os
 import signal
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import canopen
@@ -26,6 +27,8 @@ from daemon.simlink import SimLink
 from hal.axes import DriveAxis, bring_up
 from hal.bus import bus_kwargs
 from hal.emcy import describe_emcy
+from safety.estop import PendantListener
+from safety.pendant import CounterStore, Verifier, load_key
 
 log = structlog.get_logger(__name__)
 
@@ -35,6 +38,24 @@ ERR_RESET = -32003        # latch cannot be cleared yet
 ERR_NOT_SIM = -32004      # sim.* outside sim mode
 ERR_TIMEOUT = -32005      # the robot did not get there in time
 SWITCH_INTERVAL_S = 0.0005  # GIL hand-over: keeps the cycle thread's wake-ups on time
+
+
+def default_counter_path() -> Path:
+    """Where the last accepted pendant counter lives when the config names no file."""
+    state = os.environ.get("STATE_DIRECTORY")       # systemd StateDirectory=
+    base = Path(state) if state else Path.home() / ".local" / "state" / "desectbot"
+    return base / "estop-counter"
+
+
+def make_pendant(config: Config, robot: Robot) -> PendantListener:
+    """The UDP e-stop listener with the configured key and the persisted counter."""
+    est = config.safety.estop
+    key = load_key(config.resolve(est.key_file)) if est.key_file else None
+    store = CounterStore(config.resolve(est.counter_file) if est.counter_file
+                         else default_counter_path())
+    verifier = Verifier(key, store.load())
+    return PendantListener(est.bind, est.port, verifier, store, robot.stop_path,
+                           est.heartbeat_timeout_ms / 1000.0)
 
 
 def make_cycle(config: Config, network: canopen.Network, robot: Robot) -> CycleThread:
@@ -67,6 +88,7 @@ class Daemon:
         self.network.NOTIFIER_SHUTDOWN_TIMEOUT = 1.0
         self.robot: Robot | None = None
         self.cycle: CycleThread | None = None
+        self.pendant: PendantListener | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._change: asyncio.Future[None] | None = None
         self._stop = asyncio.Event()
@@ -96,6 +118,8 @@ class Daemon:
                            produces_sync=self.config.sync_source == "cycle",
                            on_bus_lost=self._bus_lost)
         self.cycle = make_cycle(self.config, self.network, self.robot)
+        self.pendant = make_pendant(self.config, self.robot)
+        self.pendant.start()
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         gc.collect()
         gc.freeze()                  # start-up objects never reach a gen-2 pause again
@@ -144,6 +168,8 @@ class Daemon:
             await self._wait(lambda: self._all_disabled(), 1.0)
             self.cycle.stop()
             self.network.sync.stop()
+        if self.pendant is not None:
+            self.pendant.close()
         await self.api.stop()
         if self.network.bus is not None:
             self.network.disconnect()
@@ -255,6 +281,7 @@ class Daemon:
                      "period_max_us": round(stats.period_max_us, 1),
                      "body_p99_us": round(stats.body_p99_us, 1)},
             "telemetry": {"recording": None, "live_url": None},
+            "safety": {"estop": self._estop_status()},
             "api": {"clients": self.api.connections},
             "uptime_s": round(time.monotonic() - self.started_at, 3),
             "bringup_s": None if self.bringup_s is None else round(self.bringup_s, 4),
@@ -263,6 +290,15 @@ class Daemon:
         if self.sim is not None:
             status["sim"] = {**self.sim.endpoint, "true_tip_pose": None}
         return status
+
+    def _estop_status(self) -> dict[str, Any]:
+        assert self.robot is not None and self.pendant is not None
+        latch = self.robot.latch
+        last = self.robot.stop_path.last_stop_s
+        return {"latched": latch.tripped, "keyed": latch.keyed, "armed": latch.armed,
+                "reason": latch.reason if latch.tripped else None,
+                "last_stop_us": None if last is None else round(last * 1e6, 1),
+                **self.pendant.status()}
 
     async def _api_status(self, params: Any) -> dict[str, Any]:
         return self._status()
@@ -291,14 +327,19 @@ class Daemon:
         return {"state": self._robot().state.value}
 
     async def _api_estop(self, params: Any) -> dict[str, Any]:
-        self._robot().estop("API estop")
-        return {"state": self._robot().state.value}
+        robot = self._robot()
+        robot.estop("API estop")                 # the drives are told now; the state follows
+        await self._wait(lambda: robot.state is RobotState.ESTOP, 0.5)
+        return {"state": robot.state.value}
 
     async def _api_reset(self, params: Any) -> dict[str, Any]:
         robot = self._robot()
         if robot.state not in (RobotState.ESTOP, RobotState.FAULT):
             return {"state": robot.state.value}
-        robot.request_reset()
+        try:
+            robot.request_reset()
+        except CommandError as exc:
+            raise app_error(ERR_RESET, str(exc)) from None
         await self._wait(lambda: not robot.reset_pending, 1.0)
         if robot.reset_pending:
             robot.cancel_reset()

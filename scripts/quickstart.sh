@@ -28,6 +28,8 @@ for a in s["axes"]:
 }
 echo "desectd --sim is up (pid $pid, log $run/desectd.log). It boots latched in ESTOP:"
 summary
+echo "\$ tools/estop --key config/estop-sim.key arm      # the pendant releases the latch"
+tools/estop --key config/estop-sim.key arm
 show reset
 show enable
 show jog '{"axis": "prox_0", "counts": 22528, "wait": true}'

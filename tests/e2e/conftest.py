@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -15,8 +16,10 @@ from pathlib import Path
 import pytest
 
 from daemon.client import ApiClient, wait_for_daemon
+from safety.pendant import PendantClient, load_key
 
 ROOT = Path(__file__).resolve().parents[2]
+KEY_FILE = ROOT / "config" / "estop-sim.key"
 
 
 @dataclass
@@ -56,9 +59,35 @@ def workdir() -> Iterator[str]:
         yield d
 
 
+def sim_config(workdir: str, **replace: str) -> Path:
+    """config/sim.toml with a free e-stop port and a private counter file, for parallel runs."""
+    text = (ROOT / "config" / "sim.toml").read_text()
+    text = re.sub(r"(?m)^port = 7701$", "port = 0", text)
+    text = re.sub(r'(?m)^key_file = "estop-sim.key"',
+                  f'counter_file = "{workdir}/estop-counter"\nkey_file = "{KEY_FILE}"', text)
+    for pattern, value in replace.items():
+        text = re.sub(pattern, value, text)
+    path = Path(workdir) / "sim.toml"
+    path.write_text(text)
+    return path
+
+
+def arm(daemon: DaemonProc) -> None:
+    """Release the pendant (a valid ARM!), as an operator does before `reset`."""
+    port = daemon.call("status")["safety"]["estop"]["port"]
+    pendant = PendantClient("127.0.0.1", port, load_key(KEY_FILE))
+    before = daemon.call("status")["safety"]["estop"]["arms"]
+    pendant.arm()
+    pendant.close()
+    for _ in range(500):
+        if daemon.call("status")["safety"]["estop"]["arms"] > before:
+            return
+    raise AssertionError("the daemon never saw the ARM!")
+
+
 @pytest.fixture
 def daemon_sim(workdir: str) -> Iterator[DaemonProc]:
-    d = start_daemon(["--sim"], workdir)
+    d = start_daemon(["--sim", "--config", str(sim_config(workdir))], workdir)
     try:
         yield d
     finally:

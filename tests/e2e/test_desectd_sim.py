@@ -10,7 +10,7 @@ import sys
 import pytest
 
 from daemon.client import ApiError
-from tests.e2e.conftest import ROOT, log_events
+from tests.e2e.conftest import ROOT, arm, log_events, sim_config, start_daemon
 
 
 def ctl(sock: str, *args: str) -> subprocess.CompletedProcess[str]:
@@ -37,6 +37,7 @@ def test_status_has_the_contract_fields(daemon_sim) -> None:
 
 def test_desectctl_reset_enable_jog_disable(daemon_sim) -> None:
     sock = daemon_sim.socket
+    arm(daemon_sim)
     assert json.loads(ctl(sock, "reset").stdout) == {"state": "DISABLED"}
     assert json.loads(ctl(sock, "enable").stdout) == {"state": "ENABLED"}
     out = ctl(sock, "jog", '{"axis": "prox_0", "counts": 22528, "wait": true}')
@@ -77,6 +78,7 @@ def test_bad_requests_get_errors_and_change_nothing(daemon_sim) -> None:
 
 
 def test_drive_fault_through_the_api(daemon_sim) -> None:
+    arm(daemon_sim)
     daemon_sim.call("reset")
     daemon_sim.call("enable")
     daemon_sim.call("sim.fault", {"kind": "drive_fault", "node": 2})
@@ -104,6 +106,7 @@ def test_drive_fault_through_the_api(daemon_sim) -> None:
 def test_subscribe_pushes_state_changes(daemon_sim) -> None:
     first = daemon_sim.call("subscribe")
     assert first["state"] == "ESTOP"
+    arm(daemon_sim)
     daemon_sim.call("reset")
     seen = []
     while (note := daemon_sim.client.next_notification(5.0)) is not None:
@@ -114,9 +117,9 @@ def test_subscribe_pushes_state_changes(daemon_sim) -> None:
 
 
 def test_sigterm_disables_and_exits_zero(workdir) -> None:
-    from tests.e2e.conftest import start_daemon
-    d = start_daemon(["--sim"], workdir)
+    d = start_daemon(["--sim", "--config", str(sim_config(workdir))], workdir)
     try:
+        arm(d)
         d.call("reset")
         d.call("enable")
     finally:
@@ -126,3 +129,68 @@ def test_sigterm_disables_and_exits_zero(workdir) -> None:
     names = [e.get("event") for e in events]
     assert "desectd.stopped" in names
     assert any(e.get("event") == "robot.state" and e.get("new") == "ESTOP" for e in events)
+
+
+def test_udp_stop_under_an_api_flood_and_no_replay_after_restart(workdir) -> None:
+    import threading
+
+    from daemon.client import ApiClient
+    from safety.pendant import PendantClient, load_key, sign, ARM
+    from tests.e2e.conftest import KEY_FILE
+
+    cfg = sim_config(workdir)
+    d = start_daemon(["--sim", "--config", str(cfg)], workdir)
+    key = load_key(KEY_FILE)
+    try:
+        port = d.call("status")["safety"]["estop"]["port"]
+        pendant = PendantClient("127.0.0.1", port, key)
+        counter = pendant.arm()
+        recorded = sign(ARM, counter, key)            # an eavesdropper keeps this one
+        for _ in range(500):
+            if d.call("status")["safety"]["estop"]["armed"]:
+                break
+        d.call("reset")
+        d.call("enable")
+        flooding = threading.Event()
+        flooding.set()
+
+        def flood() -> None:
+            with ApiClient(d.socket) as c:
+                while flooding.is_set():
+                    c.call("status")
+
+        floods = [threading.Thread(target=flood) for _ in range(4)]
+        for t in floods:
+            t.start()
+        try:
+            pendant.stop()
+            state = None
+            for _ in range(2000):
+                state = d.call("status")["state"]
+                if state == "ESTOP":
+                    break
+            assert state == "ESTOP"
+        finally:
+            flooding.clear()
+            for t in floods:
+                t.join()
+        pendant.close()
+    finally:
+        assert d.stop() == 0
+    # A restarted daemon remembers the counter: the recorded ARM! is a replay now.
+    d = start_daemon(["--sim", "--config", str(cfg)], workdir)
+    try:
+        port = d.call("status")["safety"]["estop"]["port"]
+        replayer = PendantClient("127.0.0.1", port, key)
+        replayer._sock.sendto(recorded, ("127.0.0.1", port))
+        replayer.stop()                                # a STOP after it, to know it was read
+        for _ in range(2000):
+            est = d.call("status")["safety"]["estop"]
+            if est["stops"] >= 1:
+                break
+        assert est["rejected"].get("replayed") == 1 and est["arms"] == 0
+        assert est["armed"] is False
+        with pytest.raises(ApiError, match="ARM!"):
+            d.call("reset")
+    finally:
+        assert d.stop() == 0

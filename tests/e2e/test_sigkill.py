@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import json
-import re
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 from daemon.client import ApiClient
-from tests.e2e.conftest import ROOT, start_daemon
+from tests.e2e.conftest import ROOT, arm, sim_config, start_daemon
 
 
 def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
@@ -26,10 +24,9 @@ def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
                 break
         assert ready is not None, "desect-sim never became ready"
         port = ready["can_endpoint"]["port"]
-        text = (ROOT / "config" / "sim.toml").read_text()
-        cfg = Path(workdir) / "hw.toml"
-        cfg.write_text(re.sub(r"(?m)^port = 0 .*$", f"port = {port}", text))
+        cfg = sim_config(workdir, **{r"(?m)^port = 0 .*$": f"port = {port}"})
         daemon = start_daemon(["--config", str(cfg)], workdir)
+        arm(daemon)
         daemon.call("reset")
         daemon.call("enable")
         daemon.call("jog", {"axis": "translation", "counts": 600000})
@@ -72,10 +69,8 @@ def test_daemon_exits_with_an_error_when_the_bus_goes_away(workdir) -> None:
     daemon = None
     try:
         ready = next(json.loads(line) for line in sim.stdout if '"sim.ready"' in line)
-        text = (ROOT / "config" / "sim.toml").read_text()
-        cfg = Path(workdir) / "hw.toml"
-        cfg.write_text(re.sub(r"(?m)^port = 0 .*$",
-                              f"port = {ready['can_endpoint']['port']}", text))
+        cfg = sim_config(workdir, **{r"(?m)^port = 0 .*$":
+                                     f"port = {ready['can_endpoint']['port']}"})
         daemon = start_daemon(["--config", str(cfg)], workdir)
         sim.kill()
         sim.wait(10)

@@ -78,6 +78,7 @@ class Rig:
     def enable(self) -> None:
         """From the boot ESTOP latch to ENABLED, as an operator would."""
         assert self.robot is not None
+        self.robot.latch.arm()              # what a valid ARM! from the pendant does
         self.robot.request_reset()
         assert self.wait_for(lambda: self.state() is RobotState.DISABLED), self.robot.reset_blockers
         self.robot.enable()

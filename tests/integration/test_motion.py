@@ -42,6 +42,7 @@ def test_jog_outside_soft_limits_is_rejected_and_changes_nothing(rig) -> None:
 
 
 def test_jog_needs_enabled(rig) -> None:
+    rig.robot.latch.arm()
     rig.robot.request_reset()
     assert rig.wait_for(lambda: rig.state() is RobotState.DISABLED)
     with pytest.raises(CommandError, match="ENABLED"):
@@ -53,11 +54,15 @@ def test_estop_quick_stops_then_disables_and_never_resumes(rig) -> None:
     rig.robot.jog("translation", 400000)                  # a long move
     assert rig.wait_for(lambda: abs(rig.sim.drives[6].motor.velocity) > 1000)
     rig.robot.estop("test")
-    assert rig.state() is RobotState.ESTOP
+    assert rig.robot.latch.tripped                        # at once, from this thread
+    assert rig.wait_for(lambda: rig.state() is RobotState.ESTOP, cycles=2)
     assert rig.wait_for(lambda: rig.sim.drives[6].motor.at_rest)
     assert rig.wait_for(lambda: _states(rig) == {"SWITCH ON DISABLED"})
     stopped_at = rig.sim.drives[6].motor.position
     assert stopped_at < 400000                            # the move was cut short
+    with pytest.raises(CommandError, match="ARM!"):       # keyed: the pendant must release
+        rig.robot.request_reset()
+    rig.robot.latch.arm()
     rig.robot.request_reset()
     assert rig.wait_for(lambda: rig.state() is RobotState.DISABLED)
     assert rig.wait_for(lambda: False, cycles=25) is False   # 25 cycles later, still parked

@@ -43,6 +43,6 @@ def test_kernel_sync_needs_socketcan() -> None:
     data = tomllib.loads(open("config/sim.toml").read())
     data["bus"]["sync_source"] = "kernel"             # sim.toml is on socketcand
     with pytest.raises(ConfigError, match="bus.sync_source"):
-        parse_config(data, "sim.toml")
+        parse_config(data, "config/sim.toml")
     data["bus"]["interface"] = "socketcan"
-    assert parse_config(data, "sim.toml").sync_source == "kernel"
+    assert parse_config(data, "config/sim.toml").sync_source == "kernel"

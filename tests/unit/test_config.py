@@ -4,6 +4,7 @@ the dotted key; ``python -m daemon --check-config``."""
 from __future__ import annotations
 
 import re
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -30,6 +31,8 @@ def sim_text() -> str:
 
 
 def write(tmp_path: Path, text: str | bytes, name: str = "bad.toml") -> Path:
+    """The config beside a copy of the e-stop key it names (relative to the file)."""
+    shutil.copy(REPO / "config" / "estop-sim.key", tmp_path / "estop-sim.key")
     p = tmp_path / name
     if isinstance(text, bytes):
         p.write_bytes(text)
@@ -120,9 +123,9 @@ def test_defaults_fill_omitted_sections() -> None:
     data = tomllib.loads(SIM_TOML.read_text())
     for key in ("bus", "drives", "api", "sim", "log_level"):
         data.pop(key)
-    cfg = parse_config(data, "mem.toml")
+    cfg = parse_config(data, str(SIM_TOML))
     assert cfg.bus.interface == "socketcan" and cfg.drives.abort_connection_option == 3
-    assert cfg.source == "mem.toml"
+    assert cfg.source == str(SIM_TOML)
 
 
 def test_axis_counts_rounds() -> None:
@@ -280,3 +283,10 @@ def test_cli_check_config_bad_file(tmp_path: Path, sim_text: str) -> None:
     assert proc.returncode == 1
     assert "axes[2].countz" in proc.stderr and str(path) in proc.stderr
     assert "ok" not in proc.stdout
+
+
+def test_missing_estop_key_file_is_named(tmp_path: Path, sim_text: str) -> None:
+    p = tmp_path / "cfg.toml"
+    p.write_text(sim_text, encoding="utf-8")          # no key copied beside it
+    with pytest.raises(ConfigError, match=r"safety\.estop\.key_file: .*estop-sim\.key does not"):
+        load_config(p)

@@ -13,6 +13,7 @@ import numpy as np
 
 from daemon.client import ApiClient, ApiError
 from daemon.cycle import _sleep_until
+from safety.pendant import PendantClient
 
 
 def timer_baseline(seconds: float, period_s: float) -> dict[str, float]:
@@ -46,10 +47,28 @@ def _rss_mib(pid: int) -> float:
     return float("nan")
 
 
-def run_cycle_bench(client: ApiClient, seconds: float, jog: bool = True) -> dict[str, Any]:
+def release_pendant(client: ApiClient, key: bytes | None) -> None:
+    """Send ARM! (a keyed e-stop needs it before reset) and wait until the daemon saw it."""
+    estop = client.call("status")["safety"]["estop"]
+    if not estop["keyed"] or not estop["latched"]:
+        return
+    if key is None:
+        raise SystemExit("the daemon's e-stop is keyed: pass --key FILE")
+    pendant = PendantClient("127.0.0.1", estop["port"], key)
+    pendant.arm()
+    pendant.close()
+    for _ in range(1000):
+        if client.call("status")["safety"]["estop"]["armed"]:
+            return
+    raise SystemExit("the daemon did not take the ARM!: wrong key?")
+
+
+def run_cycle_bench(client: ApiClient, seconds: float, key: bytes | None,
+                    jog: bool = True) -> dict[str, Any]:
     """Reset, enable, keep the axes moving, and measure the cycle for ``seconds``."""
     status = client.call("status")
     pid = status["pid"]
+    release_pendant(client, key)
     t0 = time.monotonic()
     client.call("reset")
     client.call("enable")

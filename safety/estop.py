@@ -1,0 +1,180 @@
+"""Emergency stop: the latch, the stop path, and the UDP pendant listener.
+
+The stop path does not depend on the asyncio loop or the control cycle: the listener is
+its own thread blocked in ``recvfrom``, and a ``STOP`` (1) trips a lock-free latch that the
+cycle obeys before it sends anything, then (2) sends quick-stop controlwords to every axis
+itself, followed by a SYNC so the synchronous RPDOs take effect at once, even with the
+cycle hung. Release needs a valid ``ARM!`` after the stop (when a key is configured) and
+then the API ``reset``; it never resumes motion.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+import structlog
+
+from safety.pendant import CounterStore, Kind, Verifier
+
+log = structlog.get_logger(__name__)
+
+SEND_LOCK_WAIT_S = 0.002   # the stop path waits this long for a cycle mid-send, then goes on
+
+
+class EstopLatch:
+    """Set at boot and by every stop; readable without a lock by the cycle."""
+
+    def __init__(self, keyed: bool) -> None:
+        self._tripped = threading.Event()
+        self._tripped.set()
+        self.keyed = keyed
+        self.armed = False
+        self.reason = "latched at boot"
+        self.trips = 0
+        self.tripped_at = time.monotonic()
+
+    @property
+    def tripped(self) -> bool:
+        return self._tripped.is_set()
+
+    def trip(self, reason: str) -> None:
+        self.armed = False                   # an ARM! from before this stop does not count
+        self.reason = reason
+        self.trips += 1
+        self.tripped_at = time.monotonic()
+        self._tripped.set()
+
+    def arm(self) -> None:
+        if self._tripped.is_set():
+            self.armed = True
+
+    def may_release(self) -> bool:
+        return not self.keyed or self.armed
+
+    def release(self) -> None:
+        """Called by the robot once its reset has succeeded."""
+        self.armed = False
+        self._tripped.clear()
+
+
+class StopPath:
+    """What a stop does, from any thread: latch first, then the drives directly."""
+
+    def __init__(self, latch: EstopLatch, send_stop: Callable[[], None],
+                 send_lock: threading.Lock) -> None:
+        self.latch = latch
+        self._send_stop = send_stop
+        self._send_lock = send_lock
+        self.last_stop_s: float | None = None     # duration of the last direct stop
+
+    def stop(self, reason: str) -> None:
+        t0 = time.perf_counter()
+        self.latch.trip(reason)
+        got = self._send_lock.acquire(timeout=SEND_LOCK_WAIT_S)
+        try:
+            self._send_stop()
+        except Exception as exc:              # a dead bus must not kill the stop thread
+            log.error("estop.send_failed", error=str(exc))
+        finally:
+            if got:
+                self._send_lock.release()
+        self.last_stop_s = time.perf_counter() - t0
+        log.warning("estop.stop", reason=reason, stop_us=round(self.last_stop_s * 1e6, 1))
+
+
+class PendantListener:
+    """UDP listener thread: STOP, BEAT and ARM! per CONTRACT.md."""
+
+    def __init__(self, bind: str, port: int, verifier: Verifier, store: CounterStore,
+                 stop_path: StopPath, heartbeat_timeout_s: float = 0.0) -> None:
+        self._verifier = verifier
+        self._store = store
+        self._stop_path = stop_path
+        self._hb_timeout = heartbeat_timeout_s
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind((bind, port))
+        self._sock.settimeout(self._poll_interval())
+        self.port = self._sock.getsockname()[1]
+        self._closing = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="estop-udp", daemon=True)
+        self.stats: Counter[str] = Counter()
+        self.changed = threading.Condition()     # notified after every datagram (tools, tests)
+        self.last_beat: float | None = None
+        self._beat_lost = False
+
+    def _poll_interval(self) -> float:
+        return max(0.005, min(0.05, self._hb_timeout / 4)) if self._hb_timeout > 0 else 0.5
+
+    def start(self) -> None:
+        self._thread.start()
+        log.info("estop.listening", port=self.port, heartbeat_timeout_s=self._hb_timeout)
+
+    def close(self) -> None:
+        self._closing.set()
+        self._thread.join(2.0)
+        self._sock.close()
+
+    def _run(self) -> None:
+        started = time.monotonic()
+        while not self._closing.is_set():
+            try:
+                data, _addr = self._sock.recvfrom(2048)
+            except TimeoutError:
+                data = None
+            except OSError:
+                if self._closing.is_set():
+                    return
+                raise
+            if data is not None:
+                self._handle(data)
+            self._check_heartbeat(started)
+            with self.changed:
+                self.changed.notify_all()
+
+    def _handle(self, data: bytes) -> None:
+        verdict = self._verifier.check(data)
+        if verdict.kind is Kind.STOP:
+            self.stats["stop"] += 1
+            self._stop_path.stop("pendant STOP")
+            return
+        if verdict.kind is Kind.REJECTED:
+            assert verdict.reason is not None
+            self.stats[f"rejected_{verdict.reason.value}"] += 1
+            return
+        assert verdict.counter is not None
+        self._store.store(verdict.counter)          # before acting: a replay stays a replay
+        if verdict.kind is Kind.BEAT:
+            self.stats["beat"] += 1
+            self.last_beat = time.monotonic()
+            self._beat_lost = False
+        else:
+            self.stats["arm"] += 1
+            self._stop_path.latch.arm()
+
+    def _check_heartbeat(self, started: float) -> None:
+        if self._hb_timeout <= 0 or self._beat_lost:
+            return
+        last = self.last_beat if self.last_beat is not None else started
+        if time.monotonic() - last > self._hb_timeout:
+            self._beat_lost = True
+            self.stats["heartbeat_lost"] += 1
+            self._stop_path.stop(f"pendant heartbeat lost (> {self._hb_timeout * 1000:.0f} ms)")
+
+    def wait_for(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        with self.changed:
+            return self.changed.wait_for(predicate, timeout)
+
+    def status(self) -> dict[str, Any]:
+        rejected = {k.removeprefix("rejected_"): v for k, v in self.stats.items()
+                    if k.startswith("rejected_")}
+        age = None if self.last_beat is None else (time.monotonic() - self.last_beat) * 1000
+        return {"port": self.port, "stops": self.stats["stop"], "beats": self.stats["beat"],
+                "arms": self.stats["arm"], "heartbeat_lost": self.stats["heartbeat_lost"],
+                "rejected": rejected, "rejected_total": sum(rejected.values()),
+                "heartbeat_age_ms": None if age is None else round(age, 1),
+                "last_counter": self._verifier.last_counter}

@@ -1,0 +1,138 @@
+"""The UDP pendant listener and the latch, with a recording stand-in for the drives."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from safety.estop import EstopLatch, PendantListener, StopPath
+from safety.pendant import BEAT, CounterStore, PendantClient, Verifier, sign
+
+KEY = bytes(range(32))
+
+
+class Drives:
+    """Counts stop sends and lets a test wait for the next one."""
+
+    def __init__(self) -> None:
+        self.stops = 0
+        self.changed = threading.Condition()
+
+    def send_stop(self) -> None:
+        with self.changed:
+            self.stops += 1
+            self.changed.notify_all()
+
+    def wait_stops(self, n: int, timeout: float = 5.0) -> bool:
+        with self.changed:
+            return self.changed.wait_for(lambda: self.stops >= n, timeout)
+
+
+def wait_stat(listener: PendantListener, key: str, n: int, timeout: float = 5.0) -> bool:
+    return listener.wait_for(lambda: listener.stats[key] >= n, timeout)
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Iterator[tuple[PendantListener, Drives, EstopLatch, PendantClient]]:
+    drives = Drives()
+    latch = EstopLatch(keyed=True)
+    store = CounterStore(tmp_path / "counter")
+    listener = PendantListener("127.0.0.1", 0, Verifier(KEY, store.load()), store,
+                               StopPath(latch, drives.send_stop, threading.Lock()))
+    listener.start()
+    client = PendantClient("127.0.0.1", listener.port, KEY)
+    yield listener, drives, latch, client
+    client.close()
+    listener.close()
+
+
+def test_latch_is_set_at_boot_and_needs_arm_when_keyed() -> None:
+    latch = EstopLatch(keyed=True)
+    assert latch.tripped and not latch.may_release()
+    latch.arm()
+    assert latch.may_release()
+    latch.trip("again")                                   # a stop after the ARM! voids it
+    assert not latch.may_release()
+    assert EstopLatch(keyed=False).may_release()
+
+
+def test_stop_datagram_stops_the_drives(rig) -> None:
+    listener, drives, latch, client = rig
+    latch.release()
+    client.stop()
+    assert drives.wait_stops(1)
+    assert latch.tripped and latch.reason == "pendant STOP"
+
+
+def test_stop_goes_through_while_the_send_lock_is_held(tmp_path: Path) -> None:
+    """A cycle stuck mid-send holds the send lock: the stop path goes on after 2 ms."""
+    drives = Drives()
+    lock = threading.Lock()
+    path = StopPath(EstopLatch(keyed=False), drives.send_stop, lock)
+    lock.acquire()
+    try:
+        path.stop("test")
+        assert drives.stops == 1
+    finally:
+        lock.release()
+
+
+def test_arm_releases_only_after_the_stop(rig) -> None:
+    listener, drives, latch, client = rig
+    client.arm()
+    assert wait_stat(listener, "arm", 1)
+    assert latch.armed
+    client.stop()
+    assert drives.wait_stops(1)
+    assert not latch.armed                                # ARM! must come after the stop
+    client.arm()
+    assert wait_stat(listener, "arm", 2)
+    assert latch.armed
+
+
+def test_forged_short_and_replayed_change_nothing_but_counters(rig) -> None:
+    listener, drives, latch, client = rig
+    client.beat()
+    assert wait_stat(listener, "beat", 1)
+    replay = sign(BEAT, listener.status()["last_counter"], KEY)
+    forged = bytearray(sign(BEAT, 2**62, KEY))
+    forged[-1] ^= 0xFF
+    raw = client._sock
+    for data in (replay, bytes(forged), b"BEA", b"x" * 44):
+        raw.sendto(data, ("127.0.0.1", listener.port))
+    assert wait_stat(listener, "rejected_short", 1)
+    assert wait_stat(listener, "rejected_unknown", 1)
+    assert wait_stat(listener, "rejected_forged", 1)
+    assert wait_stat(listener, "rejected_replayed", 1)
+    assert drives.stops == 0 and not latch.armed and listener.stats["beat"] == 1
+
+
+def test_pendant_heartbeat_loss_stops(tmp_path: Path) -> None:
+    drives = Drives()
+    latch = EstopLatch(keyed=True)
+    store = CounterStore(tmp_path / "c")
+    listener = PendantListener("127.0.0.1", 0, Verifier(KEY), store,
+                               StopPath(latch, drives.send_stop, threading.Lock()),
+                               heartbeat_timeout_s=0.1)
+    listener.start()
+    client = PendantClient("127.0.0.1", listener.port, KEY)
+    try:
+        assert drives.wait_stops(1)                       # no BEAT since start: stop
+        client.beat()
+        assert wait_stat(listener, "beat", 1)
+        assert drives.wait_stops(2)                       # and again once BEATs stop
+        assert listener.stats["heartbeat_lost"] == 2
+        assert "heartbeat lost" in latch.reason
+    finally:
+        client.close()
+        listener.close()
+
+
+def test_counter_is_persisted_before_acting(rig, tmp_path: Path) -> None:
+    listener, drives, latch, client = rig
+    counter = client.arm()
+    assert wait_stat(listener, "arm", 1)
+    assert CounterStore(tmp_path / "counter").load() == counter
