@@ -11,6 +11,7 @@ import gc
 import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,15 @@ ERR_LIMIT = -32002        # a limit would be violated
 ERR_RESET = -32003        # latch cannot be cleared yet
 ERR_NOT_SIM = -32004      # sim.* outside sim mode
 ERR_TIMEOUT = -32005      # the robot did not get there in time
-SWITCH_INTERVAL_S = 0.0005  # GIL hand-over: keeps the cycle thread's wake-ups on time
+SWITCH_INTERVAL_S = 0.0001  # GIL hand-over: keeps the cycle thread's wake-ups on time
+
+
+def _burn_cpu(seconds: float) -> None:
+    end = time.monotonic() + seconds
+    x = 0
+    while time.monotonic() < end:
+        for i in range(1000):
+            x += i * i
 
 
 def default_counter_path() -> Path:
@@ -265,6 +274,7 @@ class Daemon:
         api.register("sim.clear", self._api_sim_clear)
         api.register("sim.info", self._api_sim_info)
         api.register("loop.reset_stats", self._api_reset_stats)
+        api.register("sim.load", self._api_sim_load)
 
     def _status(self) -> dict[str, Any]:
         assert self.robot is not None and self.cycle is not None
@@ -336,6 +346,8 @@ class Daemon:
         robot = self._robot()
         if robot.state not in (RobotState.ESTOP, RobotState.FAULT):
             return {"state": robot.state.value}
+        # An ARM! sent just before (tools/estop arm; desectctl reset) gets 100 ms to arrive.
+        await self._wait(robot.latch.may_release, 0.1)
         try:
             robot.request_reset()
         except CommandError as exc:
@@ -380,6 +392,17 @@ class Daemon:
         if self.sim is None:
             raise app_error(ERR_NOT_SIM, "sim.fault is only available in sim mode")
         return await self.sim.fault(params)
+
+    async def _api_sim_load(self, params: Any) -> dict[str, Any]:
+        """Sim mode only: burn CPU in a daemon thread (Python, holding the GIL) for
+        ``seconds``, so benchmarks can show the cycle and the e-stop under load."""
+        if self.sim is None:
+            raise app_error(ERR_NOT_SIM, "sim.load is only available in sim mode")
+        seconds = require(params, "seconds", float)
+        if not 0.0 < seconds <= 600.0:
+            raise invalid_params("seconds must be in (0, 600]")
+        threading.Thread(target=_burn_cpu, args=(seconds,), name="sim-load", daemon=True).start()
+        return {"seconds": seconds}
 
     async def _api_reset_stats(self, params: Any) -> dict[str, Any]:
         assert self.cycle is not None

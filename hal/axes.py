@@ -13,6 +13,7 @@ callback blocks the thread that would deliver its answer).
 
 from __future__ import annotations
 
+import struct
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -37,6 +38,7 @@ MODE_CODES = {"pp": 1, "csp": 8}
 MODE_SUPPORT_BIT = {1: 0, 8: 7}      # 0x6502 bit per mode
 NMT_RESET_COMMUNICATION, NMT_START = 0x82, 0x01
 SDO_ATTEMPTS = 3
+_RPDO1 = struct.Struct("<Hi")      # controlword, target position
 
 
 class BringUpError(RuntimeError):
@@ -83,6 +85,7 @@ class DriveAxis:
         self.node = canopen.RemoteNode(axis.node_id, str(EDS_PATH))
         self.node.sdo.RESPONSE_TIMEOUT = bus.sdo_timeout_s
         network.add_node(self.node)
+        self._network = network
         self._sdo_lock = threading.Lock()
         self.driver = Cia402Driver()
         # Written by the notifier thread; plain attribute stores are atomic under the GIL.
@@ -242,9 +245,8 @@ class DriveAxis:
                     pdo.enabled = False
             self._retrying(pdos.save)
         self._verify_pdos(report)
-        self._cw_var, self._target_var = rpdo[1].map[0], rpdo[1].map[1]
         self._sw_var, self._pos_var = tpdo[1].map[0], tpdo[1].map[1]
-        self._rpdo1 = rpdo[1]
+        self._rpdo1_cob = rpdo[1].cob_id
         tpdo[1].add_callback(self._tpdo)
 
     def _verify_pdos(self, report: BringUpReport) -> None:
@@ -263,10 +265,10 @@ class DriveAxis:
 
     # ----------------------------------------------------------------------- cycle
     def send(self, controlword: int, target: int) -> None:
-        """Queue RPDO1 for the next SYNC (called from the cycle thread only)."""
-        self._cw_var.raw = controlword
-        self._target_var.raw = target
-        self._rpdo1.transmit()
+        """RPDO1 for the next SYNC: controlword (U16) + target (I32), the mapping that
+        bring-up wrote and read back. Packed directly: this runs 7 times a cycle and on
+        the e-stop path, where canopen's per-variable encoding costs ~30 us a frame."""
+        self._network.send_message(self._rpdo1_cob, _RPDO1.pack(controlword, target))
 
     def read_fault_info(self) -> dict[str, int]:
         """0x1001 and 0x603F after a fault; blocking SDO, never from the notifier thread."""

@@ -1,0 +1,99 @@
+"""E-stop latency: UDP STOP sent → quick-stop controlwords of all axes seen on the bus.
+
+The observer is an independent python-can client of the simulator's hub, in this
+process; latency is measured on this process's monotonic clock from just before the
+``sendto`` to the reception of the last of the axes' RPDOs carrying quick stop (0x02).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import can
+import numpy as np
+
+from daemon.client import ApiClient, ApiError
+from safety.pendant import PendantClient
+from tools.lib.cyclebench import release_pendant
+
+QUICK_STOP = 0x02
+LOAD_S = 0.3          # CPU-bound load per trial, started just before the STOP
+
+
+def _observer(status: dict[str, Any]) -> can.BusABC:
+    ep = status["sim"]["can_endpoint"]
+    bus = can.Bus(interface="socketcand", host=ep["host"], port=ep["port"],
+                  channel=ep["channel"], tcp_tune=True)
+    deadline = time.monotonic() + 5.0
+    while bus.recv(0.5) is None:                 # forwarding starts ~50 ms after joining
+        if time.monotonic() > deadline:
+            raise SystemExit("the observer sees no traffic on the simulated bus")
+    return bus
+
+
+def _drain(bus: can.BusABC) -> None:
+    while bus.recv(0) is not None:
+        pass
+
+
+def _wait_quick_stops(bus: can.BusABC, nodes: set[int], timeout: float) -> float | None:
+    seen: set[int] = set()
+    deadline = time.monotonic() + timeout
+    while seen != nodes:
+        msg = bus.recv(max(0.0, deadline - time.monotonic()))
+        if msg is None:
+            return None
+        node = msg.arbitration_id - 0x200
+        if node in nodes and len(msg.data) >= 2 and msg.data[0] & 0x8F == QUICK_STOP \
+                and msg.data[1] == 0:
+            seen.add(node)
+    return time.monotonic()
+
+
+def _enable(client: ApiClient, key: bytes | None, attempts: int = 5) -> None:
+    """ARM!, reset, enable; a fault latched under the previous trial's load is retried."""
+    for attempt in range(attempts):
+        try:
+            release_pendant(client, key)
+            client.call("reset")
+            client.call("enable")
+            return
+        except ApiError:
+            if attempt == attempts - 1:
+                raise
+            time.sleep(LOAD_S)                      # let the load thread finish first
+
+
+def run_estop_bench(client: ApiClient, key: bytes | None, trials: int, load: bool
+                    ) -> dict[str, float]:
+    status = client.call("status")
+    nodes = {a["node_id"] for a in status["axes"]}
+    bus = _observer(status)
+    pendant = PendantClient("127.0.0.1", status["safety"]["estop"]["port"], key)
+    latencies, misses = [], 0
+    tag = "load" if load else "idle"
+    try:
+        for _ in range(trials):
+            _enable(client, key)
+            if load:
+                client.call("sim.load", {"seconds": LOAD_S})
+            client.call("loop.reset_stats")          # a round trip: the load thread runs
+            _drain(bus)
+            t0 = time.monotonic()
+            pendant.stop()
+            t1 = _wait_quick_stops(bus, nodes, 1.0)
+            if t1 is None:
+                misses += 1
+            else:
+                latencies.append(t1 - t0)
+            if load:
+                time.sleep(LOAD_S)                   # the next trial starts unloaded
+    finally:
+        pendant.close()
+        bus.shutdown()
+    arr = np.array(latencies) * 1e6 if latencies else np.array([np.nan])
+    return {f"estop_{tag}_trials": trials, f"estop_{tag}_missed": misses,
+            f"estop_{tag}_p50_us": float(np.percentile(arr, 50)),
+            f"estop_{tag}_p99_us": float(np.percentile(arr, 99)),
+            f"estop_{tag}_max_us": float(arr.max())}
