@@ -93,12 +93,24 @@ class _StdlibHandler(logging.Handler):
             self.handleError(record)
 
 
+# python-can's socketcand client logs a normal split TCP read as a warning
+# ("Got incomplete message"); only its errors are worth an operator's attention.
+_QUIETED = {"can.interfaces.socketcand": logging.ERROR}
+
+
+def quiet_library_loggers() -> None:
+    """Silence library log lines that are not problems (also used by the tools)."""
+    for name, lvl in _QUIETED.items():
+        logging.getLogger(name).setLevel(lvl)
+
+
 def configure_logging(level: str = "info", stream: TextIO = sys.stdout) -> None:
     """Set up structlog and stdlib logging; calling it again replaces the previous set-up.
 
     `level` filters structlog events. Stdlib records pass from WARNING up (or from `level`,
     if higher), so chatty libraries cannot flood the journal from inside the control loop.
     """
+    quiet_library_loggers()
     try:
         levelno = _LEVELS[level.lower()]
     except KeyError:
