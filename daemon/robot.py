@@ -27,6 +27,8 @@ from daemon.cycle import Tick
 from hal.axes import DriveAxis
 from hal.cia402 import Cw, Goal, PpSetpoint, State, decode, describe_statusword, likely_cause
 from safety.estop import EstopLatch, StopPath
+from safety.limits import FAULT_AFTER as LIMIT_FAULT_AFTER
+from safety.limits import AxisLimiter
 
 log = structlog.get_logger(__name__)
 
@@ -95,6 +97,7 @@ class AxisRuntime:
         self.profile = Trapezoid(float(drive.position), cfg.max_velocity * c,
                                  cfg.max_acceleration * c)
         self.pp = PpSetpoint()
+        self.limiter = AxisLimiter.for_axis(cfg, drive.cycle_period_s)
         self.seen_tpdos = drive.tpdo_count
         self.stale_cycles = 0
         self.still_cycles = 0
@@ -408,17 +411,30 @@ class Robot:
         result = d.driver.step(d.statusword)
         cw = result.controlword
         if result.state is State.OPERATION_ENABLED and goal is Goal.ENABLED:
-            if d.mode == MODE_PP:
+            if d.mode == MODE_PP:        # the drive profiles; the jog checked the soft limits
                 cw |= axis.pp.bits(d.statusword)
                 axis.target = axis.pp.target
             else:
-                axis.target = int(round(axis.profile.step(dt)))
+                axis.target = self._limited(axis, axis.profile.step(dt))
         else:
             axis.profile.hold(float(d.position))   # bumpless: enable holds the measured position
             axis.pp.target = d.position
             axis.target = d.position
+            axis.limiter.reset(d.position)
         d.target = axis.target
         d.send(cw, axis.target)
+
+    def _limited(self, axis: AxisRuntime, target: float) -> int:
+        """Every CSP target passes the motor-space limits; repeated violations latch FAULT."""
+        value, violation = axis.limiter.apply(target)
+        if violation is not None:
+            if axis.limiter.streak == 1:
+                log.warning("limits.violation", axis=axis.cfg.name, limit=violation,
+                            wanted=round(target), sent=value)
+            if axis.limiter.streak >= LIMIT_FAULT_AFTER:
+                self._fault_locked("limit", f"{axis.cfg.name}: {violation} limit violated "
+                                   f"{axis.limiter.streak} cycles in a row")
+        return value
 
     # ----------------------------------------------------------------------- status
     def snapshot(self) -> dict[str, Any]:

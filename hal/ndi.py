@@ -35,12 +35,11 @@ from __future__ import annotations
 import math
 import re
 import struct
-import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 __all__ = [
-    "BX_START", "OKAY_REPLY", "RESET_REPLY",
+    "BX_START", "OKAY_REPLY", "RESET_REPLY", "QUATERNION_TOLERANCE",
     "PORT_OCCUPIED", "PORT_SWITCH_1", "PORT_SWITCH_2", "PORT_SWITCH_3", "PORT_INITIALIZED",
     "PORT_ENABLED", "PORT_OUT_OF_VOLUME", "PORT_PARTIALLY_OUT_OF_VOLUME", "PORT_BROKEN_SENSOR",
     "PORT_PROCESSING_EXCEPTION",
@@ -101,9 +100,11 @@ def _make_table8() -> list[int]:
 
 _T8 = _make_table8()
 # Two bytes at a time: for a 16-bit register, after xoring a little-endian 16-bit word into
-# the CRC the result of 16 shifts depends only on that xor, so one lookup per word.
-_T16 = [(_T8[x & 0xFF] >> 8) ^ _T8[((x >> 8) ^ _T8[x & 0xFF]) & 0xFF] for x in range(65536)]
-_LITTLE = sys.byteorder == "little"
+# the CRC, the result of 16 shifts depends only on that xor, so one lookup per word.
+_T8_HI = [a >> 8 for a in _T8]
+_T8_LO = [a & 0xFF for a in _T8]
+_T16 = [_T8_HI[lo] ^ _T8[hi ^ _T8_LO[lo]] for hi in range(256) for lo in range(256)]
+del _T8_HI, _T8_LO
 
 
 def crc16(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
@@ -112,19 +113,11 @@ def crc16(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
     ``crc`` continues a running CRC (``crc16(b, crc16(a)) == crc16(a + b)``).
     """
     n = len(data)
-    if n < 8:
-        t8 = _T8
-        for b in bytes(data):
-            crc = (crc >> 8) ^ t8[(crc ^ b) & 0xFF]
-        return crc
-    mv = memoryview(data).cast("B")
-    half = n & ~1
-    words = mv[:half].cast("H") if _LITTLE else struct.unpack_from(f"<{half >> 1}H", mv)
     t16 = _T16
-    for w in words:
+    for w in struct.unpack_from(f"<{n >> 1}H", data):
         crc = t16[crc ^ w]
     if n & 1:
-        crc = (crc >> 8) ^ _T8[(crc ^ mv[n - 1]) & 0xFF]
+        crc = (crc >> 8) ^ _T8[(crc ^ data[n - 1]) & 0xFF]
     return crc
 
 
@@ -429,8 +422,7 @@ def parse_reply(raw: bytes | bytearray | memoryview) -> Reply:
     if text.startswith("WARNING"):
         code_s = text[7:]
         code = int(code_s, 16) if len(code_s) == 2 and _is_hex(code_s) else None
-        return Reply("warning", text, code, "warning" + (f" 0x{code:02X}" if code is not None
-                                                          else (f": {code_s}" if code_s else "")))
+        return Reply("warning", text, code, f"device warning {code_s}".rstrip())
     return Reply("data", text)
 
 
@@ -551,16 +543,15 @@ def _check_pose(h: HandlePose, where: str) -> None:
                                 or len(h.quaternion) != 4 or len(h.position_mm) != 3):
         raise ValueError(f"{where}: valid handle 0x{h.handle:02X} needs quaternion (4), "
                          "position_mm (3) and rms_mm")
-    if h.status in ("valid", "missing"):
-        if not 0 <= h.port_status <= 0xFFFFFFFF or not 0 <= h.frame_number <= 0xFFFFFFFF:
-            raise ValueError(f"{where}: port status / frame number of 0x{h.handle:02X} "
-                             "must fit 32 bits")
-        if (h.out_of_volume != bool(h.port_status & PORT_OUT_OF_VOLUME)
-                or h.partially_out_of_volume
-                != bool(h.port_status & PORT_PARTIALLY_OUT_OF_VOLUME)):
-            raise ValueError(f"{where}: volume flags of 0x{h.handle:02X} disagree with port "
-                             f"status 0x{h.port_status:08X} (bits 0x40/0x80); build poses "
-                             "with valid_pose()/missing_pose()")
+    if not 0 <= h.port_status <= 0xFFFFFFFF or not 0 <= h.frame_number <= 0xFFFFFFFF:
+        raise ValueError(f"{where}: port status / frame number of 0x{h.handle:02X} "
+                         "must fit 32 bits")
+    if (h.out_of_volume != bool(h.port_status & PORT_OUT_OF_VOLUME)
+            or h.partially_out_of_volume
+            != bool(h.port_status & PORT_PARTIALLY_OUT_OF_VOLUME)):
+        raise ValueError(f"{where}: volume flags of 0x{h.handle:02X} disagree with port "
+                         f"status 0x{h.port_status:08X} (bits 0x40/0x80); build poses "
+                         "with valid_pose()/missing_pose()")
 
 
 def _quat_ok(q0: float, qx: float, qy: float, qz: float, tol: float) -> bool:
@@ -580,7 +571,8 @@ _BX_VALID_FULL = struct.Struct("<BB8fII")  # encoder
 _BX_MISSING_FULL = struct.Struct("<BBII")
 
 _HANDLE_VALID, _HANDLE_MISSING, _HANDLE_DISABLED = 0x01, 0x02, 0x04
-_HIDDEN_TOL = 1e-3     # |q|^2 within 1 +- tol (float32 / 4-decimal rounding is far below)
+# Accepted |q|^2 - 1 of a valid transform; float32 (BX) and 4-decimal (TX) rounding stay far below.
+QUATERNION_TOLERANCE = 1e-3
 
 
 def encode_bx(handles: Iterable[HandlePose], system_status: int = 0) -> bytes:
@@ -615,7 +607,7 @@ def encode_bx(handles: Iterable[HandlePose], system_status: int = 0) -> bytes:
 
 
 def parse_bx(frame: bytes | bytearray | memoryview, *,
-             quaternion_tolerance: float | None = _HIDDEN_TOL) -> BxReply:
+             quaternion_tolerance: float | None = QUATERNION_TOLERANCE) -> BxReply:
     """Parse one complete BX frame (exactly L + 8 bytes) and verify both CRCs.
 
     Raises :class:`NdiCrcError` on a header or body CRC mismatch, :class:`NdiReplyError` on a
@@ -625,18 +617,18 @@ def parse_bx(frame: bytes | bytearray | memoryview, *,
     ``quaternion_tolerance``; ``None`` skips that check). An ASCII ``ERRORxx`` reply given
     here raises :class:`NdiDeviceError` with the device's code.
     """
+    if type(frame) is not bytes:
+        frame = bytes(frame)          # no buffer exports held on the caller's bytearray
     n = len(frame)
     if n < 8:
-        if bytes(frame[:5]) == b"ERROR"[:n][:5] and n >= 1 and bytes(frame[:1]) == b"E":
-            pass
         raise NdiReplyError(f"truncated BX frame: {n} bytes, a frame has at least 8")
     start, length, hcrc = _BX_HEAD.unpack_from(frame, 0)
     if start != BX_START:
-        if bytes(frame[:5]) == b"ERROR" and bytes(frame[-1:]) == b"\r":
+        if frame.startswith(b"ERROR") and frame.endswith(b"\r"):
             parse_reply(frame).raise_for_error()
-        raise NdiReplyError(f"not a BX frame: starts with {bytes(frame[:2]).hex(' ')}, "
+        raise NdiReplyError(f"not a BX frame: starts with {frame[:2].hex(' ')}, "
                             f"want c4 a5: {_preview(frame)}")
-    want = crc16(memoryview(frame)[:4])
+    want = crc16(frame[:4])
     if hcrc != want:
         raise NdiCrcError(f"BX header CRC mismatch: received {hcrc:04X}, computed {want:04X} "
                           f"(reply length field {length})")
@@ -646,29 +638,28 @@ def parse_bx(frame: bytes | bytearray | memoryview, *,
     if n > total:
         raise NdiReplyError(f"BX frame has {n - total} trailing bytes after its "
                             f"{total}-byte frame")
-    body = memoryview(frame)[6:6 + length]
     (bcrc,) = _BX_U16.unpack_from(frame, total - 2)
-    want = crc16(body)
+    want = crc16(frame[6:total - 2])
     if bcrc != want:
         raise NdiCrcError(f"BX body CRC mismatch: received {bcrc:04X}, computed {want:04X} "
                           f"over {length} body bytes")
     if length < 3:
         raise NdiReplyError(f"BX body too short: {length} bytes (count + system status = 3)")
-    count = body[0]
-    off = 1
-    end = length - 2
+    count = frame[6]
+    off = 7                     # offsets into the frame; the body is frame[6:6 + length]
+    end = 6 + length - 2        # where the system status starts
     poses = []
     tol = quaternion_tolerance
     valid_s, missing_s = _BX_VALID.unpack_from, _BX_MISSING.unpack_from
     for i in range(count):
         if off + 2 > end:
             raise NdiReplyError(f"BX body ends inside handle {i + 1} of {count}")
-        handle, hstatus = body[off], body[off + 1]
+        handle, hstatus = frame[off], frame[off + 1]
         off += 2
         if hstatus == _HANDLE_VALID:
             if off + 40 > end:
                 raise NdiReplyError(f"BX body ends inside the transform of handle 0x{handle:02X}")
-            q0, qx, qy, qz, tx, ty, tz, err, ps, fn = valid_s(body, off)
+            q0, qx, qy, qz, tx, ty, tz, err, ps, fn = valid_s(frame, off)
             off += 40
             s = tx + ty + tz + err
             if s - s != 0.0:
@@ -682,7 +673,7 @@ def parse_bx(frame: bytes | bytearray | memoryview, *,
         elif hstatus == _HANDLE_MISSING:
             if off + 8 > end:
                 raise NdiReplyError(f"BX body ends inside missing handle 0x{handle:02X}")
-            ps, fn = missing_s(body, off)
+            ps, fn = missing_s(frame, off)
             off += 8
             poses.append(HandlePose(handle, "missing", None, None, None, ps,
                                     bool(ps & 0x40), bool(ps & 0x80), fn))
@@ -694,7 +685,7 @@ def parse_bx(frame: bytes | bytearray | memoryview, *,
     if off != end:
         raise NdiReplyError(f"BX body has {end - off} unexplained bytes after {count} handles "
                             "(reply option other than 0x0001/0x0801?)")
-    (system_status,) = _BX_U16.unpack_from(body, end)
+    (system_status,) = _BX_U16.unpack_from(frame, end)
     return BxReply(tuple(poses), system_status)
 
 
@@ -704,9 +695,10 @@ def find_bx_frame(buffer: bytes | bytearray | memoryview, *, max_length: int = 4
 
     Returns ``(frame, consumed)``: ``frame`` is the frame's bytes (give it to
     :func:`parse_bx`) or None, and ``consumed`` is how many bytes at the start of ``buffer``
-    the caller should drop (skipped garbage plus the frame). With ``frame is None`` the bytes
-    after ``consumed`` are kept because they may be the start of a frame still arriving.
-    ``consumed - len(frame)`` bytes were skipped.
+    the caller should drop (``del buffer[:consumed]``: skipped garbage plus the frame). With
+    ``frame is None`` the bytes after ``consumed`` are kept because they may be the start of
+    a frame still arriving. ``consumed - len(frame)`` bytes were skipped. ``buffer`` itself
+    is not modified.
 
     Resynchronisation: a candidate needs ``C4 A5``, a header CRC that matches, a reply length
     of 3..``max_length`` and, once complete, a matching body CRC; otherwise the scan moves on
@@ -718,10 +710,11 @@ def find_bx_frame(buffer: bytes | bytearray | memoryview, *, max_length: int = 4
     n = len(buf)
     i = 0
     head_s = _BX_HEAD.unpack_from
+    u16_s = _BX_U16.unpack_from
     while True:
         i = buf.find(BX_START, i)
         if i < 0:
-            # no start; keep a trailing C4 that may be the first half of one
+            # no start sequence: drop all but a trailing C4 that may be half of one
             return None, (n - 1 if n and buf[-1] == 0xC4 else n)
         if i + 6 > n:
             return None, i
@@ -732,11 +725,11 @@ def find_bx_frame(buffer: bytes | bytearray | memoryview, *, max_length: int = 4
         end = i + length + 8
         if end > n:
             return None, i
-        (bcrc,) = _BX_U16.unpack_from(buf, end - 2)
-        if bcrc != crc16(memoryview(buf)[i + 6:end - 2]):
+        frame = bytes(buf[i:end])
+        if u16_s(frame, length + 6)[0] != crc16(frame[6:-2]):
             i += 1
             continue
-        return bytes(buf[i:end]), end
+        return frame, end
 
 
 # ---------------------------------------------------------------------------------------------
@@ -819,7 +812,7 @@ def encode_tx(handles: Iterable[HandlePose], system_status: int = 0) -> bytes:
 
 
 def parse_tx(text: str | bytes | bytearray | memoryview | Reply, *,
-             quaternion_tolerance: float | None = _HIDDEN_TOL) -> TxReply:
+             quaternion_tolerance: float | None = QUATERNION_TOLERANCE) -> TxReply:
     """Parse a TX reply (option 0x0001/0x0801): a body string (CRC already stripped), a
     :class:`Reply`, or the raw bytes with CRC + CR (then the CRC is verified and an
     ``ERRORxx`` reply raises :class:`NdiDeviceError`). Raises :class:`NdiReplyError` on any
@@ -876,10 +869,11 @@ def encode_gx(ports: Sequence[HandlePose], system_status: int = 0) -> bytes:
 
 
 def parse_gx(text: str | bytes | bytearray | memoryview | Reply, *,
-             quaternion_tolerance: float | None = _HIDDEN_TOL) -> TxReply:
+             quaternion_tolerance: float | None = QUATERNION_TOLERANCE) -> TxReply:
     """Parse a legacy GX reply (option 0x0001, as in the Aurora Rev 005 recording). Returns a
     :class:`TxReply` whose handles are the ports 1, 2, 3 (``handle`` = port number,
-    ``frame_number`` 0; DISABLED/UNOCCUPIED ports get port status 0 like in TX)."""
+    ``frame_number`` 0). Unlike TX/BX, GX reports a port status for every port, so
+    DISABLED/UNOCCUPIED ports keep theirs."""
     body = _text_of(text)
     pos = 0
     entries: list[tuple[str, Sequence[str] | None]] = []
@@ -907,7 +901,6 @@ def parse_gx(text: str | bytes | bytearray | memoryview | Reply, *,
             poses.append(HandlePose(port, "missing", None, None, None, ps, bool(ps & 0x40),
                                     bool(ps & 0x80), 0))
         else:
-            if ps:
-                raise NdiReplyError(f"GX reply: {status} port {port} has port status {ps:02X}")
-            poses.append(HandlePose(port, status, None, None, None, 0, False, False, 0))
+            poses.append(HandlePose(port, status, None, None, None, ps, bool(ps & 0x40),
+                                    bool(ps & 0x80), 0))
     return TxReply(tuple(poses), system_status)

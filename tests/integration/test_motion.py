@@ -78,3 +78,17 @@ def test_enable_is_bumpless(rig) -> None:
     assert rig.wait_for(lambda: False, cycles=10) is False
     assert rig.sim.drives[3].motor.position == pytest.approx(5000.0, abs=1)
     assert rig.robot.snapshot()["axes"][2]["target_counts"] == pytest.approx(5000, abs=1)
+
+
+def test_a_runaway_command_is_clipped_and_latches_fault(rig) -> None:
+    """A target generator that jumps (a buggy controller) never reaches the drive."""
+    rig.enable()
+    axis = rig.robot.axes[0]
+    with rig.robot._lock:
+        axis.profile.position += 60000                    # teleport the command
+        axis.profile.goal = axis.profile.position
+    assert rig.wait_for(lambda: "limit" in rig.fault_codes(), cycles=20)
+    fault = [f for f in rig.robot.snapshot()["faults"] if f["code"] == "limit"][0]
+    assert "prox_0" in fault["message"] and "limit violated" in fault["message"]
+    assert rig.state() is RobotState.FAULT
+    assert abs(rig.sim.drives[1].motor.position) < 5000   # it moved a few steps, not 60000
