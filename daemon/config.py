@@ -116,6 +116,9 @@ class EstopConfig:
 @dataclass(frozen=True)
 class SafetyConfig:
     estop: EstopConfig = _spec(factory=EstopConfig)
+    blackbox_seconds: float = _spec(10.0, lo=0.5, hi=600.0, doc="cycle history kept")
+    blackbox_dir: str = _spec("", doc="empty = $STATE_DIRECTORY or ~/.local/state/desectbot, "
+                                      "then blackbox/")
 
 
 @dataclass(frozen=True)

@@ -103,6 +103,7 @@ class AxisRuntime:
         self.still_cycles = 0
         self.last_position = drive.position
         self.target = drive.position
+        self.last_cw = 0
 
 
 class Robot:
@@ -112,9 +113,13 @@ class Robot:
                  on_change: Callable[[], None] | None = None,
                  on_healthy_cycle: Callable[[], None] | None = None,
                  produces_sync: bool = True,
-                 on_bus_lost: Callable[[str], None] | None = None) -> None:
+                 on_bus_lost: Callable[[str], None] | None = None,
+                 on_latch: Callable[[str], None] | None = None,
+                 recorder: Callable[..., None] | None = None) -> None:
         self.config = config
         self._on_bus_lost = on_bus_lost or (lambda reason: None)
+        self._on_latch = on_latch or (lambda reason: None)     # FAULT/ESTOP entered
+        self._record = recorder                                  # the black box
         self._bus_error_since: float | None = None
         estop_cfg = config.safety.estop
         self.latch = EstopLatch(keyed=bool(estop_cfg.key_file))
@@ -256,6 +261,8 @@ class Robot:
             log.info("robot.state", old=self.state.value, new=state.value)
             self.state = state
             self._on_change()
+            if state in (RobotState.FAULT, RobotState.ESTOP):
+                self._on_latch(f"{state.value}: {self._cause_text()}")
 
     def _cause_text(self) -> str:
         return "; ".join(f.message for f in self.faults[-3:]) or "no recorded cause"
@@ -290,6 +297,11 @@ class Robot:
                         self._command_axis(axis, goal, dt)
             if tick.index % self._heartbeat_every == 0:
                 self.network.send_message(self._master_hb_id, [0x05])   # our own heartbeat
+            if self._record is not None:
+                ax = self.axes
+                self._record(tick.index, self.state.value, [a.drive.statusword for a in ax],
+                             [a.last_cw for a in ax], [a.drive.position for a in ax],
+                             [a.target for a in ax])
         except (can.CanError, OSError) as exc:
             # The bus is gone (adapter unplugged, hub closed): latch, keep trying a while,
             # then report it lost: the service exits and systemd restarts it cleanly.
@@ -422,6 +434,7 @@ class Robot:
             axis.target = d.position
             axis.limiter.reset(d.position)
         d.target = axis.target
+        axis.last_cw = cw
         d.send(cw, axis.target)
 
     def _limited(self, axis: AxisRuntime, target: float) -> int:

@@ -28,6 +28,7 @@ from daemon.simlink import SimLink
 from hal.axes import DriveAxis, bring_up
 from hal.bus import bus_kwargs
 from hal.emcy import describe_emcy
+from safety.blackbox import BlackBox
 from safety.estop import PendantListener
 from safety.pendant import CounterStore, Verifier, load_key
 
@@ -38,6 +39,7 @@ ERR_LIMIT = -32002        # a limit would be violated
 ERR_RESET = -32003        # latch cannot be cleared yet
 ERR_NOT_SIM = -32004      # sim.* outside sim mode
 ERR_TIMEOUT = -32005      # the robot did not get there in time
+BLACKBOX_DELAY_S = 0.5      # after a latch, so the dump also shows the reaction
 SWITCH_INTERVAL_S = 0.0001  # GIL hand-over: keeps the cycle thread's wake-ups on time
 
 
@@ -49,11 +51,15 @@ def _burn_cpu(seconds: float) -> None:
             x += i * i
 
 
+def state_directory() -> Path:
+    """systemd's StateDirectory= when set, else the user's state folder."""
+    state = os.environ.get("STATE_DIRECTORY")
+    return Path(state) if state else Path.home() / ".local" / "state" / "desectbot"
+
+
 def default_counter_path() -> Path:
     """Where the last accepted pendant counter lives when the config names no file."""
-    state = os.environ.get("STATE_DIRECTORY")       # systemd StateDirectory=
-    base = Path(state) if state else Path.home() / ".local" / "state" / "desectbot"
-    return base / "estop-counter"
+    return state_directory() / "estop-counter"
 
 
 def make_pendant(config: Config, robot: Robot) -> PendantListener:
@@ -98,6 +104,8 @@ class Daemon:
         self.robot: Robot | None = None
         self.cycle: CycleThread | None = None
         self.pendant: PendantListener | None = None
+        self.blackbox: BlackBox | None = None
+        self.last_blackbox: str | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._change: asyncio.Future[None] | None = None
         self._stop = asyncio.Event()
@@ -117,6 +125,11 @@ class Daemon:
         self.network.connect(**kwargs)
         drives = [DriveAxis(self.network, a, self.config.drives, self.config.bus,
                             self.config.cycle_period_s) for a in self.config.axes]
+        safety = self.config.safety
+        self.blackbox = BlackBox(
+            self.config.resolve(safety.blackbox_dir) if safety.blackbox_dir
+            else state_directory() / "blackbox", [a.name for a in self.config.axes],
+            rows=int(safety.blackbox_seconds * self.config.bus.cycle_hz))
         t0 = time.monotonic()
         reports = await asyncio.to_thread(bring_up, self.network, drives)
         self.bringup_s = time.monotonic() - t0
@@ -125,7 +138,8 @@ class Daemon:
         self.robot = Robot(self.config, self.network, drives, on_change=self._signal_change,
                            on_healthy_cycle=self._feed_watchdog,
                            produces_sync=self.config.sync_source == "cycle",
-                           on_bus_lost=self._bus_lost)
+                           on_bus_lost=self._bus_lost, on_latch=self._latched,
+                           recorder=self.blackbox.record)
         self.cycle = make_cycle(self.config, self.network, self.robot)
         self.pendant = make_pendant(self.config, self.robot)
         self.pendant.start()
@@ -179,6 +193,8 @@ class Daemon:
             self.network.sync.stop()
         if self.pendant is not None:
             self.pendant.close()
+        if self.blackbox is not None:
+            self.blackbox.close()
         await self.api.stop()
         if self.network.bus is not None:
             self.network.disconnect()
@@ -198,6 +214,22 @@ class Daemon:
             self._loop.call_soon_threadsafe(self._broadcast_change)
             state = self.robot.state.value if self.robot else "?"
             self.notifier.status(f"state {state}")
+
+    def _latched(self, reason: str) -> None:
+        """Cycle/API thread: FAULT or ESTOP entered. Dump the black box half a second later,
+        so the file also holds the reaction, from a worker thread."""
+        if self._loop is not None and not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(
+                self._loop.call_later, BLACKBOX_DELAY_S,
+                lambda: asyncio.ensure_future(self._dump_blackbox(reason)))
+
+    async def _dump_blackbox(self, reason: str) -> None:
+        if self._stop.is_set() or self.blackbox is None:
+            return                              # stopping: the ring file itself stays
+        path = await asyncio.to_thread(self.blackbox.dump, reason)
+        self.last_blackbox = str(path)
+        log.warning("blackbox.dumped", path=str(path), reason=reason)
+        self._signal_change()
 
     def _broadcast_change(self) -> None:
         """Resolve the present change future and arm a new one: every waiter wakes."""
@@ -291,7 +323,9 @@ class Daemon:
                      "period_max_us": round(stats.period_max_us, 1),
                      "body_p99_us": round(stats.body_p99_us, 1)},
             "telemetry": {"recording": None, "live_url": None},
-            "safety": {"estop": self._estop_status()},
+            "safety": {"estop": self._estop_status(),
+                       "blackbox": {"ring": str(self.blackbox.ring_path),
+                                    "last_dump": self.last_blackbox}},
             "api": {"clients": self.api.connections},
             "uptime_s": round(time.monotonic() - self.started_at, 3),
             "bringup_s": None if self.bringup_s is None else round(self.bringup_s, 4),

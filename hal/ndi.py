@@ -455,9 +455,11 @@ class HandlePose:
     ``status``: ``valid`` | ``missing`` | ``disabled`` (``unoccupied`` only in TX/GX text).
     ``quaternion`` is (q0, qx, qy, qz), scalar first; ``position_mm`` (x, y, z) in mm;
     ``rms_mm`` the device's fit-error indicator - all three ``None`` unless valid.
-    ``port_status`` and ``frame_number`` are 0 for disabled handles (not transmitted), and
-    ``frame_number`` is 0 in GX replies (no frame numbers there). The two volume flags are
-    bits 0x40 / 0x80 of ``port_status``.
+    ``port_status`` and ``frame_number`` are 0 for disabled/unoccupied handles in BX and TX
+    (not transmitted; the encoders ignore them), and ``frame_number`` is 0 in GX replies (no
+    frame numbers there). The two volume flags are bits 0x40 / 0x80 of ``port_status``; build
+    poses with :func:`valid_pose` / :func:`missing_pose` / :func:`disabled_pose` to keep them
+    consistent (the encoders check).
     """
 
     handle: int

@@ -65,6 +65,8 @@ def sim_config(workdir: str, **replace: str) -> Path:
     text = re.sub(r"(?m)^port = 7701$", "port = 0", text)
     text = re.sub(r'(?m)^key_file = "estop-sim.key"',
                   f'counter_file = "{workdir}/estop-counter"\nkey_file = "{KEY_FILE}"', text)
+    text = re.sub(r"(?m)^blackbox_seconds = (.*)$",
+                  f'blackbox_seconds = \\1\nblackbox_dir = "{workdir}/blackbox"', text)
     for pattern, value in replace.items():
         text = re.sub(pattern, value, text)
     path = Path(workdir) / "sim.toml"

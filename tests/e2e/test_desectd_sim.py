@@ -97,6 +97,17 @@ def test_drive_fault_through_the_api(daemon_sim) -> None:
         if info:
             break
     assert info["error_code"] == 0x2310 and info["error_register"] & 0x02   # current bit
+    dump = None
+    for _ in range(500):                              # the black box follows 0.5 s later
+        dump = client.call("status")["safety"]["blackbox"]["last_dump"]
+        if dump:
+            break
+    import numpy as np
+    rows = np.load(dump)["rows"]
+    assert (np.diff(rows["cycle"]) > 0).all()         # oldest first, no gaps in order
+    fault_rows = rows[rows["state"] == 4]             # FAULT
+    assert len(fault_rows) > 0
+    assert (fault_rows["statusword"][:, 1] & 0x0008).any()   # node 2's fault bit recorded
     with pytest.raises(ApiError):
         daemon_sim.call("enable")
     assert daemon_sim.call("reset") == {"state": "DISABLED"}, daemon_sim.call("status")["faults"]
