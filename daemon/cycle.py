@@ -101,6 +101,7 @@ class CycleThread:
         self.consecutive_overruns = 0
         self.error: BaseException | None = None
         self._reset_pending = False
+        self.last_start: float | None = None
         self._cycle_done = threading.Condition()
 
     def start(self) -> None:
@@ -151,6 +152,7 @@ class CycleThread:
             deadline = t0 + k * period
             self.clock.wait(deadline, period)
             started = time.monotonic()
+            self.last_start = started
             if self._reset_pending:
                 self._reset_pending, last_start = False, None
             if last_start is not None:

@@ -29,6 +29,7 @@ from hal.cia402 import Cw, Goal, PpSetpoint, State, decode, describe_statusword,
 from safety.estop import EstopLatch, StopPath
 from safety.limits import FAULT_AFTER as LIMIT_FAULT_AFTER
 from safety.limits import AxisLimiter
+from safety.liveness import Liveness
 
 log = structlog.get_logger(__name__)
 
@@ -150,6 +151,15 @@ class Robot:
         for axis in self.axes:
             axis.drive.on_tpdo = self._tpdo_arrived
         self._expected: dict[int, int] = {}
+        self.liveness = Liveness()
+        self._node_sources: dict[str, DriveAxis] = {}
+        timeout_s = config.bus.node_heartbeat_timeout_ms / 1000.0
+        for axis in self.axes:
+            name = f"can.node{axis.drive.node_id}"
+            self._node_sources[name] = axis.drive
+            self.liveness.register(name, timeout_s, "FAULT: node silent; the drive itself "
+                                   "stops on the daemon's heartbeat (0x1016/0x6007)",
+                                   lambda d=axis.drive: d.last_heartbeat)
 
     # ----------------------------------------------------------------------- commands
     def enable(self) -> None:
@@ -329,10 +339,6 @@ class Robot:
                 if axis.stale_cycles == bus.stale_cycles_fault:
                     self._fault_locked("pdo_timeout", f"node {d.node_id} ({d.cfg.name}): no TPDO "
                                        f"for {axis.stale_cycles} cycles")
-            age = d.heartbeat_age(now)
-            if age is not None and age * 1000.0 > bus.node_heartbeat_timeout_ms:
-                self._fault_locked("node_silent", f"node {d.node_id} ({d.cfg.name}): no heartbeat "
-                                   f"for more than {bus.node_heartbeat_timeout_ms} ms")
             if decode(d.statusword) in (State.FAULT, State.FAULT_REACTION_ACTIVE) \
                     and not d.driver.resetting:
                 emcy = d.last_emcy.text if d.last_emcy else "no EMCY received"
@@ -344,14 +350,18 @@ class Robot:
             axis.last_position = d.position
         if any_fresh:
             self._last_rx_time = now
+        for src in self.liveness.check(now):
+            d = self._node_sources.get(src.name)
+            if d is not None:
+                self._fault_locked("node_silent", f"node {d.node_id} ({d.cfg.name}): no heartbeat "
+                                   f"for more than {bus.node_heartbeat_timeout_ms} ms")
 
     def _causes_gone(self, now: float) -> list[str]:
-        bus = self.config.bus
+        silent = {self._node_sources[s.name].node_id for s in self.liveness.stale("can.", now)}
         causes = []
         for axis in self.axes:
             d = axis.drive
-            age = d.heartbeat_age(now)
-            if age is None or age * 1000.0 > bus.node_heartbeat_timeout_ms:
+            if d.node_id in silent:
                 causes.append(f"node {d.node_id} ({d.cfg.name}) is silent")
             elif decode(d.statusword) in (State.FAULT, State.FAULT_REACTION_ACTIVE):
                 causes.append(f"node {d.node_id} ({d.cfg.name}) is still in FAULT")

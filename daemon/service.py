@@ -143,6 +143,7 @@ class Daemon:
         self.cycle = make_cycle(self.config, self.network, self.robot)
         self.pendant = make_pendant(self.config, self.robot)
         self.pendant.start()
+        self._register_liveness()
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         gc.collect()
         gc.freeze()                  # start-up objects never reach a gen-2 pause again
@@ -214,6 +215,18 @@ class Daemon:
             self._loop.call_soon_threadsafe(self._broadcast_change)
             state = self.robot.state.value if self.robot else "?"
             self.notifier.status(f"state {state}")
+
+    def _register_liveness(self) -> None:
+        """The sources the cycle does not watch itself; they are shown in status."""
+        assert self.robot is not None and self.cycle is not None and self.pendant is not None
+        live, cycle, pendant = self.robot.liveness, self.cycle, self.pendant
+        live.register("cycle", 3 * self.config.cycle_period_s,
+                      "systemd watchdog (fed only by a healthy cycle) restarts the daemon; "
+                      "the drives stop on the missing heartbeat", lambda: cycle.last_start)
+        timeout_ms = self.config.safety.estop.heartbeat_timeout_ms
+        if timeout_ms > 0:
+            live.register("pendant", timeout_ms / 1000.0,
+                          "ESTOP, by the e-stop thread itself", lambda: pendant.last_beat)
 
     def _latched(self, reason: str) -> None:
         """Cycle/API thread: FAULT or ESTOP entered. Dump the black box half a second later,
@@ -324,6 +337,7 @@ class Daemon:
                      "body_p99_us": round(stats.body_p99_us, 1)},
             "telemetry": {"recording": None, "live_url": None},
             "safety": {"estop": self._estop_status(),
+                       "liveness": self.robot.liveness.status(),
                        "blackbox": {"ring": str(self.blackbox.ring_path),
                                     "last_dump": self.last_blackbox}},
             "api": {"clients": self.api.connections},

@@ -33,6 +33,9 @@ def test_status_has_the_contract_fields(daemon_sim) -> None:
     assert set(s["sim"]) >= {"can_endpoint", "tracker_port", "true_tip_pose"}
     assert set(s["sim"]["can_endpoint"]) == {"host", "port", "channel"}
     assert s["telemetry"] == {"recording": None, "live_url": None}
+    live = s["safety"]["liveness"]
+    assert set(live) == {"cycle"} | {f"can.node{n}" for n in range(1, 8)}
+    assert all(src["alive"] and src["reaction"] for src in live.values())
 
 
 def test_desectctl_reset_enable_jog_disable(daemon_sim) -> None:
