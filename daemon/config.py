@@ -117,6 +117,10 @@ class EstopConfig:
 class SafetyConfig:
     estop: EstopConfig = _spec(factory=EstopConfig)
     blackbox_seconds: float = _spec(10.0, lo=0.5, hi=600.0, doc="cycle history kept")
+    following_lag_s: float = _spec(0.05, lo=0.0, hi=1.0,
+                                   doc="host following-error bound: drives.following_error_window"
+                                       " + |commanded velocity| x this lag")
+    following_cycles: int = _spec(5, lo=1, hi=1000, doc="cycles beyond the bound that latch FAULT")
     blackbox_dir: str = _spec("", doc="empty = $STATE_DIRECTORY or ~/.local/state/desectbot, "
                                       "then blackbox/")
 

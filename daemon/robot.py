@@ -105,6 +105,7 @@ class AxisRuntime:
         self.last_position = drive.position
         self.target = drive.position
         self.last_cw = 0
+        self.lag_cycles = 0
 
 
 class Robot:
@@ -345,6 +346,7 @@ class Robot:
                 if self._fault_locked("drive_fault", f"node {d.node_id} ({d.cfg.name}): "
                                       f"drive fault: {emcy}"):
                     self.fault_info_wanted.add(d.node_id)     # 0x1001/0x603F, read by SDO
+            self._check_following(axis)
             moved = abs(d.position - axis.last_position) > 1
             axis.still_cycles = 0 if moved else axis.still_cycles + 1
             axis.last_position = d.position
@@ -355,6 +357,25 @@ class Robot:
             if d is not None:
                 self._fault_locked("node_silent", f"node {d.node_id} ({d.cfg.name}): no heartbeat "
                                    f"for more than {bus.node_heartbeat_timeout_ms} ms")
+
+    def _check_following(self, axis: AxisRuntime) -> None:
+        """Velocity-scaled following error: measured position vs the last target sent.
+
+        The drive has its own fixed window (0x6065); this bound grows with the commanded
+        speed, so it stays tight at rest and does not trip during fast, correct moves.
+        """
+        d, safety = axis.drive, self.config.safety
+        if d.mode == MODE_PP or d.driver.last_state is not State.OPERATION_ENABLED:
+            axis.lag_cycles = 0
+            return
+        c = axis.cfg.counts_per_unit
+        bound = (self.config.drives.following_error_window * c
+                 + abs(axis.profile.velocity) * safety.following_lag_s)
+        lag = abs(axis.target - d.position)
+        axis.lag_cycles = axis.lag_cycles + 1 if lag > bound else 0
+        if axis.lag_cycles == safety.following_cycles:
+            self._fault_locked("following_error", f"{axis.cfg.name}: {lag:.0f} counts behind the "
+                               f"command for {axis.lag_cycles} cycles (bound {bound:.0f})")
 
     def _causes_gone(self, now: float) -> list[str]:
         silent = {self._node_sources[s.name].node_id for s in self.liveness.stale("can.", now)}

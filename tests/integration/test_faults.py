@@ -84,3 +84,25 @@ def test_heartbeat_loss_on_the_drive_side_quick_stops_it(rig) -> None:
     assert drive.motor.at_rest and drive.state.value == "SWITCH ON DISABLED"
     assert drive.error_code == 0x8130
     assert drive.nmt_state == 127                         # 0x1029 = 0: pre-operational
+
+
+def test_host_following_error_catches_a_blocked_axis(rig) -> None:
+    """The drive's own window is switched off here: the daemon's bound must catch it."""
+    rig.enable()
+    drive = rig.sim.drives[4]
+    with rig.sim.lock:
+        drive.node.data_store.setdefault(0x6065, {})[0] = (0).to_bytes(4, "little")
+        drive.motor.max_velocity = 0.0                    # mechanically blocked
+    rig.robot.jog("dist_135", 150000)
+    assert rig.wait_for(lambda: "following_error" in rig.fault_codes(), cycles=400)
+    fault = [f for f in rig.robot.snapshot()["faults"] if f["code"] == "following_error"][0]
+    assert fault["message"].startswith("dist_135:")
+    assert drive.error_code != 0x8611                     # not the drive: the host saw it
+
+
+def test_fast_correct_moves_do_not_trip_the_following_bound(rig) -> None:
+    rig.enable()
+    for counts in (150000, -300000, 150000):
+        rig.robot.jog("prox_90", counts)
+        assert rig.wait_for(lambda: not rig.robot.axis_moving("prox_90"), cycles=1000)
+    assert rig.state() is RobotState.ENABLED, rig.robot.snapshot()["faults"]
