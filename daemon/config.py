@@ -121,6 +121,7 @@ class SafetyConfig:
                                    doc="host following-error bound: drives.following_error_window"
                                        " + |commanded velocity| x this lag")
     following_cycles: int = _spec(5, lo=1, hi=1000, doc="cycles beyond the bound that latch FAULT")
+    max_bend_deg: float = _spec(90.0, lo=1.0, hi=180.0, doc="per segment, on every command")
     blackbox_dir: str = _spec("", doc="empty = $STATE_DIRECTORY or ~/.local/state/desectbot, "
                                       "then blackbox/")
 

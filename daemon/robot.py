@@ -21,6 +21,7 @@ import can
 import canopen
 import structlog
 
+from controllers.kinematics import RobotGeometry
 from controllers.profile import step_towards
 from daemon.config import AxisConfig, Config
 from daemon.cycle import Tick
@@ -30,6 +31,7 @@ from safety.estop import EstopLatch, StopPath
 from safety.limits import FAULT_AFTER as LIMIT_FAULT_AFTER
 from safety.limits import AxisLimiter
 from safety.liveness import Liveness
+from safety.workspace import KINEMATIC_AXES, BendingLimit
 
 log = structlog.get_logger(__name__)
 
@@ -106,6 +108,7 @@ class AxisRuntime:
         self.target = drive.position
         self.last_cw = 0
         self.lag_cycles = 0
+        self.following = False          # this cycle's target comes from the trajectory (CSP)
 
 
 class Robot:
@@ -152,6 +155,12 @@ class Robot:
         for axis in self.axes:
             axis.drive.on_tpdo = self._tpdo_arrived
         self._expected: dict[int, int] = {}
+        by_name = {a.cfg.name: a for a in self.axes}
+        self._kinematic = [by_name[n] for n in KINEMATIC_AXES if n in by_name]
+        self._bending = BendingLimit(
+            RobotGeometry(), [a.cfg.counts_per_unit for a in self._kinematic],
+            config.safety.max_bend_deg) if len(self._kinematic) == len(KINEMATIC_AXES) else None
+        self._bending_streak = 0
         self.liveness = Liveness()
         self._node_sources: dict[str, DriveAxis] = {}
         timeout_s = config.bus.node_heartbeat_timeout_ms / 1000.0
@@ -255,6 +264,11 @@ class Robot:
             if not lo <= goal <= hi:
                 raise CommandError(f"jog of {name} to {goal:.0f} counts leaves the soft limits "
                                    f"[{lo}, {hi}]")
+            if self._bending is not None and axis in self._kinematic:
+                goals = [a.profile.goal + (counts if a is axis else 0) for a in self._kinematic]
+                _, violation = self._bending.clip(goals)
+                if violation is not None:
+                    raise CommandError(f"jog of {name} refused by the bending limit: {violation}")
             axis.profile.goal = goal
             if axis.drive.mode == MODE_PP:
                 axis.pp.request(int(goal))
@@ -306,6 +320,10 @@ class Robot:
                     goal = self._axis_goal()         # a stop cannot slip in between
                     for axis in self.axes:
                         self._command_axis(axis, goal, dt)
+                    self._check_bending()
+                    for axis in self.axes:
+                        axis.drive.target = axis.target
+                        axis.drive.send(axis.last_cw, axis.target)
             if tick.index % self._heartbeat_every == 0:
                 self.network.send_message(self._master_hb_id, [0x05])   # our own heartbeat
             if self._record is not None:
@@ -446,7 +464,9 @@ class Robot:
         return Goal.QUICK_STOP
 
     def _command_axis(self, axis: AxisRuntime, goal: Goal, dt: float) -> None:
+        """This cycle's controlword and target of one axis (sent after the checks)."""
         d = axis.drive
+        axis.following = False
         if goal is Goal.QUICK_STOP and axis.still_cycles >= STANDSTILL_CYCLES \
                 and d.driver.last_state is not State.OPERATION_ENABLED:
             goal = Goal.DISABLED            # stopped: take the torque off once at standstill
@@ -459,14 +479,32 @@ class Robot:
                 axis.target = axis.pp.target
             else:
                 axis.target = self._limited(axis, axis.profile.step(dt))
+                axis.following = True
         else:
             axis.profile.hold(float(d.position))   # bumpless: enable holds the measured position
             axis.pp.target = d.position
             axis.target = d.position
             axis.limiter.reset(d.position)
-        d.target = axis.target
         axis.last_cw = cw
-        d.send(cw, axis.target)
+
+    def _check_bending(self) -> None:
+        """Task-space net under every CSP command: segment bending scaled back to its limit.
+        Only while all kinematic axes follow targets: a hold is never turned into a move."""
+        kin = self._kinematic
+        if self._bending is None or not all(a.following for a in kin):
+            self._bending_streak = 0
+            return
+        clipped, violation = self._bending.clip([a.target for a in kin])
+        if violation is None:
+            self._bending_streak = 0
+            return
+        for axis, value in zip(kin, clipped):
+            axis.target = int(round(value))
+        self._bending_streak += 1
+        if self._bending_streak == 1:
+            log.warning("limits.violation", limit="bending", detail=violation)
+        if self._bending_streak >= LIMIT_FAULT_AFTER:
+            self._fault_locked("limit", f"{violation} for {self._bending_streak} cycles")
 
     def _limited(self, axis: AxisRuntime, target: float) -> int:
         """Every CSP target passes the motor-space limits; repeated violations latch FAULT."""

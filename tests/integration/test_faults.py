@@ -93,7 +93,7 @@ def test_host_following_error_catches_a_blocked_axis(rig) -> None:
     with rig.sim.lock:
         drive.node.data_store.setdefault(0x6065, {})[0] = (0).to_bytes(4, "little")
         drive.motor.max_velocity = 0.0                    # mechanically blocked
-    rig.robot.jog("dist_135", 150000)
+    rig.robot.jog("dist_135", 100000)                     # 63° of bending: allowed
     assert rig.wait_for(lambda: "following_error" in rig.fault_codes(), cycles=400)
     fault = [f for f in rig.robot.snapshot()["faults"] if f["code"] == "following_error"][0]
     assert fault["message"].startswith("dist_135:")
@@ -102,7 +102,7 @@ def test_host_following_error_catches_a_blocked_axis(rig) -> None:
 
 def test_fast_correct_moves_do_not_trip_the_following_bound(rig) -> None:
     rig.enable()
-    for counts in (150000, -300000, 150000):
+    for counts in (100000, -200000, 100000):
         rig.robot.jog("prox_90", counts)
         assert rig.wait_for(lambda: not rig.robot.axis_moving("prox_90"), cycles=1000)
     assert rig.state() is RobotState.ENABLED, rig.robot.snapshot()["faults"]

@@ -92,3 +92,12 @@ def test_a_runaway_command_is_clipped_and_latches_fault(rig) -> None:
     assert "prox_0" in fault["message"] and "limit violated" in fault["message"]
     assert rig.state() is RobotState.FAULT
     assert abs(rig.sim.drives[1].motor.position) < 5000   # it moved a few steps, not 60000
+
+
+def test_jog_past_the_bending_limit_is_refused_naming_it(rig) -> None:
+    rig.enable()
+    with pytest.raises(CommandError, match=r"bending limit: segment 1 bending 9\d\.\d° exceeds 90°"):
+        rig.robot.jog("prox_0", 150000)                   # 6.7 mm of stroke = 95°
+    assert not rig.robot.axis_moving("prox_0")
+    rig.robot.jog("prox_0", 100000)                       # 63°: fine
+    assert rig.wait_for(lambda: not rig.robot.axis_moving("prox_0"), cycles=1000)

@@ -1,0 +1,65 @@
+"""Task-space limits: maximum bending per segment and the training dome.
+
+Bending applies to every command (it is mechanical: past it the tendons or the joints are
+overloaded); it is checked on the six kinematic motor targets of a cycle and clipped by
+scaling each segment's bending back to the limit, the rest of the command unchanged. The
+dome (the paper's training volume, φ60 × 45 mm, base on the X-Z plane of the task frame,
+apex along +Y) is where task-space commands may send the tip: it rejects targets.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from controllers.kinematics import RobotGeometry, counts_matrix
+
+KINEMATIC_AXES = ("prox_0", "prox_90", "dist_45", "dist_135", "rotation", "translation")
+
+
+@dataclass(frozen=True)
+class Dome:
+    radius_mm: float = 30.0       # paper: φ60 mm circular base
+    height_mm: float = 45.0       # paper: 45 mm high
+    base_y_mm: float = 0.0        # ASSUMED: the base on the task X-Z plane through home
+
+    def contains(self, p: Sequence[float], tol_mm: float = 1e-9) -> bool:
+        """Inside the half-ellipsoid x²+z² ≤ R²(1 − (y/H)²), 0 ≤ y ≤ H (y from the base)."""
+        x, y, z = p[0], p[1] - self.base_y_mm, p[2]
+        if not -tol_mm <= y <= self.height_mm + tol_mm:
+            return False
+        return math.hypot(x, z) <= self.radius_mm * math.sqrt(max(0.0, 1 - (y / self.height_mm) ** 2)) + tol_mm
+
+    def why_outside(self, p: Sequence[float]) -> str | None:
+        if self.contains(p):
+            return None
+        return (f"tip target ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm is outside the training dome "
+                f"φ{2 * self.radius_mm:.0f} × {self.height_mm:.0f} mm")
+
+
+class BendingLimit:
+    """|θ| of each segment ≤ max, on motor counts (the map counts → bending is linear)."""
+
+    def __init__(self, geom: RobotGeometry, counts_per_unit: Sequence[float],
+                 max_bend_deg: float = 90.0) -> None:
+        self._to_counts = counts_matrix(geom, counts_per_unit)
+        self._to_joints = np.linalg.inv(self._to_counts)
+        self.max_rad = math.radians(max_bend_deg)
+
+    def clip(self, counts6: Sequence[float]) -> tuple[list[float], str | None]:
+        """The counts with each segment's bending scaled back to the limit, and which one."""
+        q = self._to_joints @ np.asarray(counts6, dtype=float)
+        violation = None
+        for seg, (i, j) in enumerate(((0, 1), (2, 3)), start=1):
+            bend = math.hypot(q[i], q[j])
+            if bend > self.max_rad:
+                q[i] *= self.max_rad / bend
+                q[j] *= self.max_rad / bend
+                violation = (f"segment {seg} bending {math.degrees(bend):.1f}° exceeds "
+                             f"{math.degrees(self.max_rad):.0f}°")
+        if violation is None:
+            return list(counts6), None
+        return list(self._to_counts @ q), violation

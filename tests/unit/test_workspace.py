@@ -1,0 +1,44 @@
+"""Task-space limits: the training dome and the bending per segment."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from controllers.kinematics import RobotGeometry, joints_to_counts
+from safety.workspace import BendingLimit, Dome
+
+CPU = [22528.0] * 4 + [125.156, 22528.0]
+
+
+def test_the_papers_test_paths_lie_inside_the_dome() -> None:
+    dome = Dome()
+    for p in [(0, 0, 0), (20, 15, 15), (-20, 15, -15), (-6, 8, 0), (0, 8, 6), (15, 6, 0),
+              (0, 44.9, 0)]:
+        assert dome.contains(p), p
+    for p in [(0, -1, 0), (0, 46, 0), (31, 0, 0), (23, 30, 0)]:
+        assert not dome.contains(p), p
+        assert "outside the training dome" in dome.why_outside(p)
+
+
+def test_bending_within_the_limit_is_untouched() -> None:
+    geom = RobotGeometry()
+    limit = BendingLimit(geom, CPU, max_bend_deg=90.0)
+    q = [math.radians(40), math.radians(-30), 0.2, 0.1, 0.3, 5.0]
+    counts = list(joints_to_counts(q, geom, CPU))
+    out, violation = limit.clip(counts)
+    assert violation is None and out == counts
+
+
+def test_excess_bending_is_scaled_back_keeping_direction_and_other_axes() -> None:
+    geom = RobotGeometry()
+    limit = BendingLimit(geom, CPU, max_bend_deg=90.0)
+    q = [math.radians(80), math.radians(80), 0.1, 0.0, 0.5, 7.0]     # |θ1| = 113°
+    out, violation = limit.clip(list(joints_to_counts(q, geom, CPU)))
+    assert violation.startswith("segment 1 bending 113.")
+    inv = limit._to_joints
+    q_out = inv @ out
+    assert math.degrees(math.hypot(q_out[0], q_out[1])) == pytest.approx(90.0)
+    assert q_out[0] == pytest.approx(q_out[1])                       # same direction
+    assert q_out[2:] == pytest.approx(q[2:])                         # the rest unchanged
