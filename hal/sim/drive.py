@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -63,12 +63,6 @@ class _PdoMap:
     last_sent: bytes | None = None               # transmission type 0 sends on change
 
 
-@dataclass
-class DriveFaultInfo:
-    code: int
-    time: float = field(default_factory=time.time)
-
-
 class SimDrive:
     """One simulated drive; the :class:`~hal.sim.simulator.Simulator` owns and steps it."""
 
@@ -101,11 +95,9 @@ class SimDrive:
         self.controlword = 0
         self.mode = 0                       # "no mode" until the master picks one
         self.target = int(round(self.motor.position))
-        self.demand = float(self.target)    # the set-point the position loop follows
         self.error_code = 0
         self.error_register = 0
         self.error_history: list[int] = []
-        self.fault: DriveFaultInfo | None = None
         self.internal_limit = False
         self.following_error_since: float | None = None
         self.pp_ack = False
@@ -338,7 +330,6 @@ class SimDrive:
         if bit is None or not supported >> bit & 1:
             raise SdoAbortedError(0x06090030)     # value range of parameter exceeded
         self.mode = mode
-        self.demand = self.motor.position
         self.target = int(round(self.motor.position))
 
     def _set_target(self, value: int) -> None:
@@ -373,7 +364,6 @@ class SimDrive:
         if st is State.FAULT:
             if rising & 0x80 and not self._fault_active():
                 self.state = State.SWITCH_ON_DISABLED           # 15
-                self.fault = None
                 self.following_error_since = None
                 self.error_code = 0
                 self.error_register = 0
@@ -422,9 +412,9 @@ class SimDrive:
             self.motor.coast_to_rest()
 
     def _enter_operation(self) -> None:
-        """Start holding the present position: enabling must never cause a jump."""
+        """Operation Enabled: in CSP the drive follows 0x607A from now on (a bumpless master
+        sends the measured position), in PP it waits for the next set-point."""
         self.state = State.OPERATION_ENABLED
-        self.demand = self.motor.position
         if self.mode == MODE_PP:
             self.pp_target = None
         self.following_error_since = None
@@ -451,7 +441,6 @@ class SimDrive:
         if self.nmt_state != NMT_STOPPED and not self.silent:
             self.node.emcy.send(code, self.error_register)
         if not keep_state:
-            self.fault = DriveFaultInfo(code)
             self.state = State.FAULT_REACTION_ACTIVE
 
     def inject_fault(self, code: int = EMCY_OVERCURRENT) -> None:
