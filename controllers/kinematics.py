@@ -43,6 +43,9 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+#: The six motors the kinematics use, in the order of q, strokes and counts (config axis names).
+KINEMATIC_AXES = ("prox_0", "prox_90", "dist_45", "dist_135", "rotation", "translation")
+
 FloatArray = NDArray[np.float64]
 
 __all__ = [

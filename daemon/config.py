@@ -132,6 +132,9 @@ class SimConfig:
 
     seed: int = _spec(0, lo=0, hi=2**32 - 1)
     start_timeout_s: float = _spec(20.0, lo=1.0, hi=300.0)
+    twin_params: str = _spec("", doc="digital-twin parameters, relative to this file; "
+                                     "empty = the bundled config/twin.toml")
+    twin_rate_hz: float = _spec(100.0, lo=5.0, hi=1000.0, doc="how often the twin is stepped")
 
 
 @dataclass(frozen=True)
@@ -253,6 +256,9 @@ def _check_consistency(cfg: Config, where: str) -> None:
                           f"bus.master_heartbeat_ms ({cfg.bus.master_heartbeat_ms})")
     if cfg.bus.node_heartbeat_timeout_ms <= cfg.bus.node_heartbeat_ms:
         raise ConfigError(f"{where}: bus.node_heartbeat_timeout_ms: must exceed bus.node_heartbeat_ms")
+    if cfg.sim.twin_params and not cfg.resolve(cfg.sim.twin_params).is_file():
+        raise ConfigError(f"{where}: sim.twin_params: {cfg.resolve(cfg.sim.twin_params)} "
+                          "does not exist")
     key_file = cfg.safety.estop.key_file
     if key_file and not cfg.resolve(key_file).is_file():
         raise ConfigError(f"{where}: safety.estop.key_file: {cfg.resolve(key_file)} does not exist")
@@ -286,6 +292,11 @@ def load_config(path: str | Path) -> Config:
 def repo_root() -> Path:
     """The source tree root (config/ lives there in an editable install)."""
     return Path(__file__).resolve().parent.parent
+
+
+def twin_params_path(cfg: Config) -> Path:
+    return cfg.resolve(cfg.sim.twin_params) if cfg.sim.twin_params \
+        else repo_root() / "config" / "twin.toml"
 
 
 def default_sim_config_path() -> Path:

@@ -19,7 +19,7 @@ from typing import Any
 import canopen
 import structlog
 
-from daemon.api import ApiServer, app_error, invalid_params, require
+from daemon.api import ApiServer, RpcError, app_error, invalid_params, require
 from daemon.config import Config
 from daemon.cycle import BusSyncClock, CycleThread
 from daemon.notify import SystemdNotifier
@@ -359,7 +359,14 @@ class Daemon:
                 **self.pendant.status()}
 
     async def _api_status(self, params: Any) -> dict[str, Any]:
-        return self._status()
+        status = self._status()
+        if self.sim is not None:         # the twin's truth, from the simulator (sim mode only)
+            try:
+                info = await asyncio.wait_for(self.sim.info(), 0.5)
+                status["sim"]["true_tip_pose"] = info.get("true_tip_pose")
+            except (asyncio.TimeoutError, OSError, RpcError) as exc:
+                log.warning("sim.info_failed", error=str(exc))
+        return status
 
     def _robot(self) -> Robot:
         assert self.robot is not None

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.kinematics import RobotGeometry, counts_matrix
+from controllers.kinematics import KINEMATIC_AXES, RobotGeometry, counts_matrix
 
-KINEMATIC_AXES = ("prox_0", "prox_90", "dist_45", "dist_135", "rotation", "translation")
+__all__ = ["KINEMATIC_AXES", "BendingLimit", "Dome"]
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,10 @@ import can
 import canopen
 import structlog
 
-from daemon.config import AxisConfig, Config
+from daemon.config import AxisConfig, Config, twin_params_path
+from controllers.kinematics import KINEMATIC_AXES
 from hal.sim.hub import CanHub
+from hal.sim.twin import Twin, TwinParams
 from hal.sim.drive import EMCY_OVERCURRENT, SimDrive
 from hal.sim.motor import AxisMotor
 
@@ -149,6 +151,12 @@ class Simulator:
         self._stop = threading.Event()
         self._clock_thread: threading.Thread | None = None
         self.faults: list[dict[str, Any]] = []
+        self.twin = Twin(TwinParams.from_toml(twin_params_path(config)),
+                         seed=config.sim.seed)
+        names = {a.name: a.node_id for a in config.axes}
+        self._twin_nodes = [names[n] for n in KINEMATIC_AXES] \
+            if all(n in names for n in KINEMATIC_AXES) else None
+        self.true_tip: tuple[list[float], list[float]] | None = None
 
     def start(self) -> None:
         self._transport.connect(self.network)
@@ -177,9 +185,11 @@ class Simulator:
                          * MOTOR_HEADROOM)
 
     def _run_clock(self) -> None:
-        """The drives' own control loop: it runs whether or not the master sends SYNC."""
-        last = time.monotonic()
+        """The drives' own control loop: it runs whether or not the master sends SYNC.
+        The twin (the mechanics on the sliders) is stepped at ``sim.twin_rate_hz``."""
+        last = last_twin = time.monotonic()
         next_t = last + self._tick_period
+        twin_period = 1.0 / self.config.sim.twin_rate_hz
         while not self._stop.is_set():
             time.sleep(max(0.0, next_t - time.monotonic()))
             now = time.monotonic()
@@ -188,6 +198,11 @@ class Simulator:
             with self.lock:
                 for drive in self.drives.values():
                     drive.tick(dt)
+                if self._twin_nodes is not None and now - last_twin >= twin_period:
+                    counts = [self.drives[n].motor.position for n in self._twin_nodes]
+                    p, q = self.twin.step(counts, now - last_twin)
+                    last_twin = now
+                    self.true_tip = (p.tolist(), q.tolist())
 
     # ----------------------------------------------------------------------- faults
     def inject_request(self, params: Any) -> dict[str, Any]:
@@ -240,6 +255,9 @@ class Simulator:
             return {
                 "faults": list(self.faults),
                 "frames_dropped": self._transport.frames_dropped(),
+                "true_tip_pose": None if self.true_tip is None else {
+                    "position": self.true_tip[0], "quaternion": self.true_tip[1]},
+                "twin_params_hash": self.twin.params_hash(),
                 "drives": {nid: {"position": d.motor.position, "velocity": d.motor.velocity,
                                  "state": d.state.value, "nmt": d.nmt_state,
                                  "error_code": d.error_code} for nid, d in self.drives.items()},

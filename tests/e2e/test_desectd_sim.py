@@ -40,14 +40,19 @@ def test_status_has_the_contract_fields(daemon_sim) -> None:
 
 def test_desectctl_reset_enable_jog_disable(daemon_sim) -> None:
     sock = daemon_sim.socket
+    home = daemon_sim.call("status")["sim"]["true_tip_pose"]
+    assert len(home["position"]) == 3 and len(home["quaternion"]) == 4
     arm(daemon_sim)
     assert json.loads(ctl(sock, "reset").stdout) == {"state": "DISABLED"}
     assert json.loads(ctl(sock, "enable").stdout) == {"state": "ENABLED"}
     out = ctl(sock, "jog", '{"axis": "prox_0", "counts": 22528, "wait": true}')
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["to_counts"] == 22528
-    axes = json.loads(ctl(sock, "status").stdout)["axes"]
-    assert axes[0]["position_counts"] == pytest.approx(22528, abs=1)
+    status = json.loads(ctl(sock, "status").stdout)
+    assert status["axes"][0]["position_counts"] == pytest.approx(22528, abs=1)
+    # 1 mm on the 0° proximal slider bends the twin: its true tip moves along task X.
+    moved = status["sim"]["true_tip_pose"]["position"]
+    assert moved[0] - home["position"][0] > 1.0
     assert json.loads(ctl(sock, "disable").stdout) == {"state": "DISABLED"}
 
 
