@@ -127,6 +127,18 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
+class TrackerConfig:
+    """The NDI Aurora on a serial line (sim: the simulator's pty)."""
+
+    enabled: bool = _spec(False)
+    port: str = _spec("", doc="serial device; empty with --sim = the simulator's pty")
+    baud: int = _spec(115200, lo=9600, hi=1_228_739)
+    rate_hz: float = _spec(40.0, lo=1.0, hi=100.0)
+    handle: int = _spec(0, lo=0, hi=15, doc="which of the device's handles is the tip sensor")
+    registration: str = _spec("", doc="tracker-to-task calibration file, relative to this file")
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """What ``desectd --sim`` asks of the simulator it starts."""
 
@@ -144,6 +156,7 @@ class Config:
     drives: DriveConfig = _spec(factory=DriveConfig)
     api: ApiConfig = _spec(factory=ApiConfig)
     safety: SafetyConfig = _spec(factory=SafetyConfig)
+    tracker: TrackerConfig = _spec(factory=TrackerConfig)
     sim: SimConfig = _spec(factory=SimConfig)
     log_level: Literal["debug", "info", "warning", "error"] = _spec("info")
     source: str = field(default="<memory>", metadata={"internal": True})
@@ -177,6 +190,10 @@ def _check_scalar(value: Any, tp: Any, where: str) -> Any:
         if value not in typing.get_args(tp):
             allowed = ", ".join(repr(a) for a in typing.get_args(tp))
             raise ConfigError(f"{where}: {value!r} is not one of {allowed}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -259,6 +276,11 @@ def _check_consistency(cfg: Config, where: str) -> None:
     if cfg.sim.twin_params and not cfg.resolve(cfg.sim.twin_params).is_file():
         raise ConfigError(f"{where}: sim.twin_params: {cfg.resolve(cfg.sim.twin_params)} "
                           "does not exist")
+    if cfg.tracker.enabled:
+        reg = cfg.tracker.registration
+        if not reg or not cfg.resolve(reg).is_file():
+            raise ConfigError(f"{where}: tracker.registration: a registration file is required "
+                              f"when the tracker is enabled ({cfg.resolve(reg) if reg else 'none'})")
     key_file = cfg.safety.estop.key_file
     if key_file and not cfg.resolve(key_file).is_file():
         raise ConfigError(f"{where}: safety.estop.key_file: {cfg.resolve(key_file)} does not exist")
@@ -304,4 +326,4 @@ def default_sim_config_path() -> Path:
 
 
 __all__ = ["ApiConfig", "AxisConfig", "BusConfig", "Config", "ConfigError", "DriveConfig",
-           "EstopConfig", "SafetyConfig", "SimConfig", "load_config", "parse_config", "default_sim_config_path", "repo_root"]
+           "EstopConfig", "SafetyConfig", "SimConfig", "TrackerConfig", "load_config", "parse_config", "default_sim_config_path", "repo_root"]

@@ -25,6 +25,8 @@ from daemon.cycle import BusSyncClock, CycleThread
 from daemon.notify import SystemdNotifier
 from daemon.robot import CommandError, Robot, RobotState
 from daemon.simlink import SimLink
+from daemon.tracker import Tracker
+from hal.registration import Registration
 from hal.axes import DriveAxis, bring_up
 from hal.bus import bus_kwargs
 from hal.emcy import describe_emcy
@@ -104,6 +106,7 @@ class Daemon:
         self.robot: Robot | None = None
         self.cycle: CycleThread | None = None
         self.pendant: PendantListener | None = None
+        self.tracker: Tracker | None = None
         self.blackbox: BlackBox | None = None
         self.last_blackbox: str | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -143,6 +146,7 @@ class Daemon:
         self.cycle = make_cycle(self.config, self.network, self.robot)
         self.pendant = make_pendant(self.config, self.robot)
         self.pendant.start()
+        self.tracker = self._make_tracker()
         self._register_liveness()
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         gc.collect()
@@ -194,6 +198,8 @@ class Daemon:
             self.network.sync.stop()
         if self.pendant is not None:
             self.pendant.close()
+        if self.tracker is not None:
+            await asyncio.to_thread(self.tracker.close)
         if self.blackbox is not None:
             self.blackbox.close()
         await self.api.stop()
@@ -216,6 +222,17 @@ class Daemon:
             state = self.robot.state.value if self.robot else "?"
             self.notifier.status(f"state {state}")
 
+    def _make_tracker(self) -> Tracker | None:
+        cfg = self.config.tracker
+        if not cfg.enabled:
+            return None
+        port = cfg.port or (self.sim.endpoint.get("tracker_port") if self.sim else None)
+        if not port:
+            raise RuntimeError("tracker.enabled but no tracker.port (and no simulator pty)")
+        tracker = Tracker(cfg, port, Registration.from_toml(self.config.resolve(cfg.registration)))
+        tracker.start()
+        return tracker
+
     def _register_liveness(self) -> None:
         """The sources the cycle does not watch itself; they are shown in status."""
         assert self.robot is not None and self.cycle is not None and self.pendant is not None
@@ -223,6 +240,10 @@ class Daemon:
         live.register("cycle", 3 * self.config.cycle_period_s,
                       "systemd watchdog (fed only by a healthy cycle) restarts the daemon; "
                       "the drives stop on the missing heartbeat", lambda: cycle.last_start)
+        if self.tracker is not None:
+            live.register("tracker", 3.0 / self.config.tracker.rate_hz,
+                          "status.tracker.valid = false (never the last good pose); "
+                          "tracker-based control stops", self.tracker.last_valid)
         timeout_ms = self.config.safety.estop.heartbeat_timeout_ms
         if timeout_ms > 0:
             live.register("pendant", timeout_ms / 1000.0,
@@ -327,7 +348,8 @@ class Daemon:
         stats = self.cycle.stats()
         status: dict[str, Any] = {
             **snap,
-            "tracker": {"valid": False, "pose": None, "frame": "task"},
+            "tracker": self.tracker.status() if self.tracker is not None
+            else {"valid": False, "pose": None, "frame": "task", "reason": "no tracker configured"},
             "controller": {"active": None},
             "loop": {"rate_hz": stats.rate_hz, "cycles": stats.cycles,
                      "overruns": stats.overruns, "missed_deadlines": stats.missed_deadlines,

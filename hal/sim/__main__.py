@@ -22,7 +22,11 @@ from daemon.api import ApiServer, invalid_params
 from daemon.config import ConfigError, default_sim_config_path, load_config
 from daemon.logs import configure_logging
 from hal.sim.hub import CanHub
+from hal.registration import Registration
+from hal.sim.aurora import AuroraSim
 from hal.sim.simulator import HubTransport, Simulator
+
+TRACKER_FAULTS = ("tracker_unplug", "tracker_garbage")
 
 log = structlog.get_logger("desect-sim")
 
@@ -33,6 +37,8 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="daemon config whose axes are simulated (default: config/sim.toml)")
     p.add_argument("--port", type=int, default=0, help="hub TCP port on 127.0.0.1 (0 = any)")
     p.add_argument("--control-socket", default=None, help="Unix socket for sim.fault etc.")
+    p.add_argument("--tracker-link", default=None,
+                   help="symlink to the simulated Aurora's pty (default: beside the control socket)")
     p.add_argument("--ready-fd", type=int, default=None,
                    help="write the ready line to this inherited fd instead of stdout")
     p.add_argument("--orphan-exit-s", type=float, default=None,
@@ -51,28 +57,61 @@ class SimService:
             tempfile.mkdtemp(prefix="desect-sim-"), "control.sock")
         self.api = ApiServer(self.control_path)
         self.sim: Simulator | None = None
+        self.aurora: AuroraSim | None = None
+        self._registration: Registration | None = None
 
     async def start(self) -> dict[str, Any]:
         await self.hub.start()
         channel = self.config.bus.channel
         self.sim = Simulator(self.config, HubTransport(self.hub, channel, self.config.sim.seed))
         self.sim.start()
+        tracker_port = self._start_aurora()
         self.api.register("sim.fault", self._fault)
         self.api.register("sim.clear", self._clear)
         self.api.register("sim.info", self._info)
         await self.api.start()
         return {"event": "sim.ready", "pid": os.getpid(),
                 "can_endpoint": {"host": "127.0.0.1", "port": self.hub.port, "channel": channel},
-                "control_socket": self.control_path, "tracker_port": None}
+                "control_socket": self.control_path, "tracker_port": tracker_port}
+
+    def _start_aurora(self) -> str | None:
+        """The simulated Aurora on a pty, reporting the twin's tip through the registration
+        (the inverse of the daemon's calibration file) and the measurement model."""
+        tracker = self.config.tracker
+        if not tracker.enabled:
+            return None
+        self._registration = Registration.from_toml(self.config.resolve(tracker.registration))
+        link = self.args.tracker_link or os.path.join(os.path.dirname(self.control_path),
+                                                      "aurora")
+        self.aurora = AuroraSim(link, rate_hz=tracker.rate_hz, seed=self.config.sim.seed,
+                                pose_source=self._tip_in_tracker_frame)
+        return self.aurora.start()
+
+    def _tip_in_tracker_frame(self) -> tuple[Any, Any] | None:
+        assert self.sim is not None and self._registration is not None
+        tip = self.sim.tracked_tip
+        return None if tip is None else self._registration.to_tracker(*tip)
 
     async def stop(self) -> None:
         await self.api.stop()
+        if self.aurora is not None:
+            await asyncio.to_thread(self.aurora.stop)
         if self.sim is not None:
             await asyncio.to_thread(self.sim.stop)
         await self.hub.stop()
 
     async def _fault(self, params: Any) -> dict[str, Any]:
         assert self.sim is not None
+        kind = params.get("kind") if isinstance(params, dict) else None
+        if kind in TRACKER_FAULTS:
+            if self.aurora is None:
+                raise invalid_params(f"{kind}: the tracker is not simulated (tracker.enabled)")
+            if kind == "tracker_unplug":
+                self.aurora.unplug()
+            else:
+                self.aurora.inject_garbage(int(params.get("bytes", 2000)))
+            self.sim.faults.append({"kind": kind})
+            return {"kind": kind}
         try:
             return self.sim.inject_request(params)
         except ValueError as exc:
@@ -80,6 +119,8 @@ class SimService:
 
     async def _clear(self, params: Any) -> dict[str, Any]:
         assert self.sim is not None
+        if self.aurora is not None and not self.aurora.plugged:
+            self.aurora.replug()
         self.sim.clear()
         return {"cleared": True}
 

@@ -157,6 +157,7 @@ class Simulator:
         self._twin_nodes = [names[n] for n in KINEMATIC_AXES] \
             if all(n in names for n in KINEMATIC_AXES) else None
         self.true_tip: tuple[list[float], list[float]] | None = None
+        self.tracked_tip: tuple[Any, Any] | None = None
 
     def start(self) -> None:
         self._transport.connect(self.network)
@@ -202,7 +203,9 @@ class Simulator:
                     counts = [self.drives[n].motor.position for n in self._twin_nodes]
                     p, q = self.twin.step(counts, now - last_twin)
                     last_twin = now
-                    self.true_tip = (p.tolist(), q.tolist())
+                    self.tracked_tip = (p, q)          # what a registered tracker sees
+                    tp, tq = self.twin.last_true
+                    self.true_tip = (tp.tolist(), tq.tolist())
 
     # ----------------------------------------------------------------------- faults
     def inject_request(self, params: Any) -> dict[str, Any]:

@@ -390,6 +390,7 @@ class Twin:
         p, R = self._static_pose(strokes, drive, load_g)
         p_rel = self._R_home.T @ (p - self._p_home)
         R_rel = self._R_home.T @ R
+        self.last_true = (p_rel, matrix_to_quaternion(R_rel))   # truth, before registration
         p_meas = self._R_reg @ p_rel + self._t_reg
         R_meas = self._R_reg @ R_rel
         return p_meas, matrix_to_quaternion(R_meas)

@@ -67,6 +67,8 @@ def sim_config(workdir: str, **replace: str) -> Path:
                   f'counter_file = "{workdir}/estop-counter"\nkey_file = "{KEY_FILE}"', text)
     text = re.sub(r"(?m)^blackbox_seconds = (.*)$",
                   f'blackbox_seconds = \\1\nblackbox_dir = "{workdir}/blackbox"', text)
+    text = text.replace('registration = "registration-sim.toml"',
+                        f'registration = "{ROOT}/config/registration-sim.toml"')
     for pattern, value in replace.items():
         text = re.sub(pattern, value, text)
     path = Path(workdir) / "sim.toml"

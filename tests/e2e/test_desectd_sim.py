@@ -25,7 +25,7 @@ def test_status_has_the_contract_fields(daemon_sim) -> None:
     for axis in s["axes"]:
         assert set(axis) >= {"name", "node_id", "cia402_state", "position_counts", "target_counts"}
         assert axis["cia402_state"] == "SWITCH ON DISABLED"
-    assert s["tracker"] == {"valid": False, "pose": None, "frame": "task"}
+    assert set(s["tracker"]) >= {"valid", "pose", "frame"} and s["tracker"]["frame"] == "task"
     assert s["controller"] == {"active": None}
     assert set(s["loop"]) >= {"rate_hz", "cycles", "overruns", "period_p99_us"}
     assert s["loop"]["rate_hz"] == 250.0 and s["loop"]["cycles"] > 0
@@ -34,8 +34,9 @@ def test_status_has_the_contract_fields(daemon_sim) -> None:
     assert set(s["sim"]["can_endpoint"]) == {"host", "port", "channel"}
     assert s["telemetry"] == {"recording": None, "live_url": None}
     live = s["safety"]["liveness"]
-    assert set(live) == {"cycle"} | {f"can.node{n}" for n in range(1, 8)}
-    assert all(src["alive"] and src["reaction"] for src in live.values())
+    assert set(live) == {"cycle", "tracker"} | {f"can.node{n}" for n in range(1, 8)}
+    assert all(src["reaction"] for src in live.values())
+    assert all(src["alive"] for name, src in live.items() if name != "tracker")  # may connect
 
 
 def test_desectctl_reset_enable_jog_disable(daemon_sim) -> None:
@@ -213,3 +214,30 @@ def test_udp_stop_under_an_api_flood_and_no_replay_after_restart(workdir) -> Non
             d.call("reset")
     finally:
         assert d.stop() == 0
+
+
+def _tracker(d, predicate, tries: int = 3000):
+    for _ in range(tries):                            # each status is a round trip
+        s = d.call("status")
+        if predicate(s):
+            return s
+    raise AssertionError(s["tracker"])
+
+
+def test_the_daemon_reads_the_simulated_aurora_in_the_task_frame(daemon_sim) -> None:
+    import numpy as np
+    s = _tracker(daemon_sim, lambda s: s["tracker"]["valid"])
+    seen, truth = s["tracker"]["pose"], s["sim"]["true_tip_pose"]
+    err = np.linalg.norm(np.subtract(seen["position"], truth["position"]))
+    assert err < 3.0, (seen, truth)                   # 0.48 mm RMS tracker + registration
+    assert abs(np.linalg.norm(seen["quaternion"]) - 1.0) < 1e-6
+    assert s["safety"]["liveness"]["tracker"]["alive"]
+    daemon_sim.call("sim.fault", {"kind": "tracker_unplug"})
+    s = _tracker(daemon_sim, lambda s: not s["tracker"]["valid"])
+    assert s["tracker"]["pose"] is None and s["tracker"]["reason"]   # never the last good pose
+    daemon_sim.call("sim.clear")
+    _tracker(daemon_sim, lambda s: s["tracker"]["valid"])             # reconnected
+    daemon_sim.call("sim.fault", {"kind": "tracker_garbage"})
+    s = _tracker(daemon_sim, lambda s: s["tracker"]["counts"].get("corrupt", 0) > 0
+                 or not s["tracker"]["valid"])
+    _tracker(daemon_sim, lambda s: s["tracker"]["valid"])             # and recovered

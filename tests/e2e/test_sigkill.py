@@ -24,7 +24,8 @@ def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
                 break
         assert ready is not None, "desect-sim never became ready"
         port = ready["can_endpoint"]["port"]
-        cfg = sim_config(workdir, **{r"(?m)^port = 0 .*$": f"port = {port}"})
+        cfg = sim_config(workdir, **{r"(?m)^port = 0 .*$": f"port = {port}",
+                                     r'(?m)^port = "".*$': f'port = "{ready["tracker_port"]}"'})
         daemon = start_daemon(["--config", str(cfg)], workdir)
         arm(daemon)
         daemon.call("reset")
@@ -70,7 +71,8 @@ def test_daemon_exits_with_an_error_when_the_bus_goes_away(workdir) -> None:
     try:
         ready = next(json.loads(line) for line in sim.stdout if '"sim.ready"' in line)
         cfg = sim_config(workdir, **{r"(?m)^port = 0 .*$":
-                                     f"port = {ready['can_endpoint']['port']}"})
+                                     f"port = {ready['can_endpoint']['port']}",
+                                     r'(?m)^port = "".*$': f'port = "{ready["tracker_port"]}"'})
         daemon = start_daemon(["--config", str(cfg)], workdir)
         sim.kill()
         sim.wait(10)

@@ -32,7 +32,8 @@ def sim_text() -> str:
 
 def write(tmp_path: Path, text: str | bytes, name: str = "bad.toml") -> Path:
     """The config beside a copy of the e-stop key it names (relative to the file)."""
-    shutil.copy(REPO / "config" / "estop-sim.key", tmp_path / "estop-sim.key")
+    for name in ("estop-sim.key", "registration-sim.toml"):       # files it names, beside it
+        shutil.copy(REPO / "config" / name, tmp_path / name)
     p = tmp_path / name
     if isinstance(text, bytes):
         p.write_bytes(text)
@@ -288,5 +289,6 @@ def test_cli_check_config_bad_file(tmp_path: Path, sim_text: str) -> None:
 def test_missing_estop_key_file_is_named(tmp_path: Path, sim_text: str) -> None:
     p = tmp_path / "cfg.toml"
     p.write_text(sim_text, encoding="utf-8")          # no key copied beside it
+    shutil.copy(REPO / "config" / "registration-sim.toml", tmp_path / "registration-sim.toml")
     with pytest.raises(ConfigError, match=r"safety\.estop\.key_file: .*estop-sim\.key does not"):
         load_config(p)

@@ -1,0 +1,60 @@
+"""The tip pose from the NDI Aurora, in the task frame, for status and the controllers.
+
+The driver's own thread does the serial I/O; this keeps only the latest sample and turns it
+into a task-frame pose through the registration. An invalid sample (missing, out of volume,
+stale, corrupt, disconnected) is reported as such: the last good pose is never shown instead.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from daemon.config import TrackerConfig
+from hal.aurora import AuroraDriver
+from hal.registration import Registration
+
+
+class Tracker:
+    def __init__(self, cfg: TrackerConfig, port: str, registration: Registration) -> None:
+        self.cfg = cfg
+        self.registration = registration
+        self.driver = AuroraDriver(port, cfg.baud, rate_hz=cfg.rate_hz)
+
+    def start(self) -> None:
+        self.driver.start()
+
+    def close(self) -> None:
+        self.driver.close()
+
+    def _tip(self) -> Any:
+        sample = self.driver.latest
+        if sample is None or not sample.valid or len(sample.handles) <= self.cfg.handle:
+            return sample, None
+        handle = sample.handles[self.cfg.handle]
+        if handle.status != "valid" or handle.position_mm is None or handle.quaternion is None:
+            return sample, None
+        return sample, handle
+
+    def last_valid(self) -> float | None:
+        """Monotonic time of the latest sample if it is valid (liveness), else None."""
+        sample, handle = self._tip()
+        return None if handle is None else sample.time_monotonic
+
+    def status(self) -> dict[str, Any]:
+        sample, handle = self._tip()
+        pose = None
+        if handle is not None:
+            p, q = self.registration.to_task(np.array(handle.position_mm),
+                                             np.array(handle.quaternion))
+            pose = {"position": p, "quaternion": q}
+        reason = None
+        if pose is None:
+            reason = "no sample yet" if sample is None else (sample.reason or "tip handle not valid")
+        return {"valid": pose is not None, "pose": pose, "frame": "task",
+                "frame_number": None if sample is None else sample.frame_number,
+                "reason": reason, "port": self.driver.port,
+                "connected": self.driver.connected,
+                "counts": dict(self.driver.counts),
+                "registration_residual_mm": self.registration.residual_mm}
