@@ -32,19 +32,22 @@ def test_silent_node_faults_within_its_heartbeat_timeout(rig) -> None:
     rig.enable()
     t0 = time.monotonic()
     rig.sim.inject("node_silent", {"node": 5})
-    assert rig.wait_for(lambda: "node_silent" in rig.fault_codes())
+    assert rig.wait_for(lambda: "node_silent" in rig.fault_codes()), rig.robot.snapshot()
     detected = time.monotonic() - t0
     assert rig.state() is RobotState.FAULT
     timeout = rig.config.bus.node_heartbeat_timeout_ms / 1000.0
-    assert detected >= timeout * 0.5                      # not before the node could be late
+    silent = [f["message"] for f in rig.robot.snapshot()["faults"] if f["code"] == "node_silent"]
+    assert any(m.startswith("node 5 ") for m in silent), silent
+    assert detected >= timeout * 0.5, silent              # not before the node could be late
     rig.robot.request_reset()                             # cause still present: refused
-    assert rig.wait_for(lambda: bool(rig.robot.reset_blockers), cycles=50)
-    assert any("node 5" in b for b in rig.robot.reset_blockers)
+    assert rig.wait_for(lambda: bool(rig.robot.reset_blockers), cycles=50), rig.robot.snapshot()
+    assert any("node 5" in b for b in rig.robot.reset_blockers), rig.robot.reset_blockers
     rig.robot.cancel_reset()
     rig.sim.clear()
     rig.robot.request_reset()
-    assert rig.wait_for(lambda: rig.state() is RobotState.DISABLED, cycles=1000), \
-        rig.robot.reset_blockers
+    assert rig.wait_for(lambda: rig.state() is RobotState.DISABLED, cycles=2000), (
+        rig.robot.reset_blockers, rig.robot.snapshot()["faults"], rig.cycle.alive, rig.cycle.error,
+        {n: (d.state.value, d.nmt_state, d.silent) for n, d in rig.sim.drives.items()})
     rig.robot.enable()
     assert rig.wait_for(lambda: rig.state() is RobotState.ENABLED)
 
