@@ -127,6 +127,20 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
+class KinematicsConfig:
+    """The nominal constant-curvature model (controllers.kinematics.RobotGeometry), in mm."""
+
+    L1: float = _spec(18.0, lo=1.0, hi=200.0, doc="proximal segment; paper: 18 mm")
+    L2: float = _spec(18.0, lo=1.0, hi=200.0, doc="distal segment; paper: 18 mm")
+    Lm: float = _spec(5.0, lo=0.0, hi=100.0, doc="rigid mid link; ASSUMED")
+    d_t: float = _spec(20.0, lo=0.0, hi=100.0, doc="distal end to the Aurora coil; ASSUMED")
+    r1: float = _spec(4.0, lo=0.1, hi=20.0, doc="proximal tendon radius; ASSUMED")
+    r2: float = _spec(4.0, lo=0.1, hi=20.0, doc="distal tendon radius; ASSUMED")
+    proximal_offset_deg: float = _spec(0.0, lo=-180.0, hi=180.0, doc="paper: pair at 0/90 deg")
+    distal_offset_deg: float = _spec(45.0, lo=-180.0, hi=180.0, doc="paper: rotated 45 deg")
+
+
+@dataclass(frozen=True)
 class TrackerConfig:
     """The NDI Aurora on a serial line (sim: the simulator's pty)."""
 
@@ -157,6 +171,7 @@ class Config:
     api: ApiConfig = _spec(factory=ApiConfig)
     safety: SafetyConfig = _spec(factory=SafetyConfig)
     tracker: TrackerConfig = _spec(factory=TrackerConfig)
+    kinematics: KinematicsConfig = _spec(factory=KinematicsConfig)
     sim: SimConfig = _spec(factory=SimConfig)
     log_level: Literal["debug", "info", "warning", "error"] = _spec("info")
     source: str = field(default="<memory>", metadata={"internal": True})
@@ -326,4 +341,4 @@ def default_sim_config_path() -> Path:
 
 
 __all__ = ["ApiConfig", "AxisConfig", "BusConfig", "Config", "ConfigError", "DriveConfig",
-           "EstopConfig", "SafetyConfig", "SimConfig", "TrackerConfig", "load_config", "parse_config", "default_sim_config_path", "repo_root"]
+           "EstopConfig", "KinematicsConfig", "SafetyConfig", "SimConfig", "TrackerConfig", "load_config", "parse_config", "default_sim_config_path", "repo_root"]

@@ -11,6 +11,7 @@ motion always needs a further explicit ``enable``.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import threading
 import time
@@ -158,7 +159,8 @@ class Robot:
         by_name = {a.cfg.name: a for a in self.axes}
         self._kinematic = [by_name[n] for n in KINEMATIC_AXES if n in by_name]
         self._bending = BendingLimit(
-            RobotGeometry(), [a.cfg.counts_per_unit for a in self._kinematic],
+            RobotGeometry.from_dict(dataclasses.asdict(config.kinematics)),
+            [a.cfg.counts_per_unit for a in self._kinematic],
             config.safety.max_bend_deg) if len(self._kinematic) == len(KINEMATIC_AXES) else None
         self._bending_streak = 0
         self.liveness = Liveness()
