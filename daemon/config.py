@@ -122,6 +122,11 @@ class SafetyConfig:
                                        " + |commanded velocity| x this lag")
     following_cycles: int = _spec(5, lo=1, hi=1000, doc="cycles beyond the bound that latch FAULT")
     max_bend_deg: float = _spec(90.0, lo=1.0, hi=180.0, doc="per segment, on every command")
+    redundancy_mm: float = _spec(15.0, lo=0.5, hi=200.0,
+                                 doc="tracker vs model tip distance allowed while enabled")
+    redundancy_latency_s: float = _spec(0.25, lo=0.01, hi=10.0,
+                                        doc="how long a disagreement or a silent tracker lasts "
+                                            "before FAULT")
     blackbox_dir: str = _spec("", doc="empty = $STATE_DIRECTORY or ~/.local/state/desectbot, "
                                       "then blackbox/")
 

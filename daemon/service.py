@@ -7,6 +7,7 @@ resumes motion by itself; motion needs ``reset`` and then ``enable``.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import gc
 import os
 import signal
@@ -25,7 +26,9 @@ from daemon.cycle import BusSyncClock, CycleThread
 from daemon.notify import SystemdNotifier
 from daemon.robot import CommandError, Robot, RobotState
 from daemon.simlink import SimLink
+from controllers.kinematics import KINEMATIC_AXES, RobotGeometry, counts_to_joints, fk
 from daemon.tracker import Tracker
+from safety.redundancy import Redundancy
 from hal.registration import Registration
 from hal.axes import DriveAxis, bring_up
 from hal.bus import bus_kwargs
@@ -171,6 +174,8 @@ class Daemon:
             return 1
         tasks = [asyncio.create_task(self._push_changes()),
                  asyncio.create_task(self._read_fault_objects())]
+        if self.tracker is not None:
+            tasks.append(asyncio.create_task(self._watch_redundancy()))
         await self._stop.wait()
         for task in tasks:
             task.cancel()
@@ -310,6 +315,35 @@ class Daemon:
                     if not conn.notify("status", diff):
                         self._subscribers.discard(conn)
             await asyncio.sleep(0.02)        # coalesce bursts: at most 50 pushes/s
+
+    async def _watch_redundancy(self) -> None:
+        """While enabled, the tracker's tip must agree with the model at the measured counts."""
+        assert self.robot is not None and self.tracker is not None
+        robot, tracker, safety = self.robot, self.tracker, self.config.safety
+        check = Redundancy(safety.redundancy_mm, safety.redundancy_latency_s)
+        geom = RobotGeometry.from_dict(dataclasses.asdict(self.config.kinematics))
+        names = {a.name for a in self.config.axes}
+        if not names.issuperset(KINEMATIC_AXES):
+            log.warning("redundancy.off", reason="the config lacks a kinematic axis",
+                        needed=list(KINEMATIC_AXES))
+            return
+        kin = [self.config.axis(n) for n in KINEMATIC_AXES]
+        cpu = [a.counts_per_unit for a in kin]
+        while True:
+            await asyncio.sleep(1.0 / self.config.tracker.rate_hz)
+            if robot.state is not RobotState.ENABLED:
+                check.reset()
+                continue
+            positions = {a["name"]: a["position_counts"] for a in robot.snapshot()["axes"]}
+            q = counts_to_joints([positions[a.name] for a in kin], geom, cpu)
+            model_p, _ = fk(q, geom)
+            sample, handle = tracker.tip()
+            seen = None if handle is None else tracker.status()["pose"]["position"]
+            age = None if handle is None else time.monotonic() - sample.time_monotonic
+            problem = check.update(time.monotonic(), model_p.tolist(), seen, age)
+            if problem is not None:
+                robot.fault("redundancy", f"tracker-vs-model check: {problem}")
+                check.reset()
 
     async def _read_fault_objects(self) -> None:
         """After a drive fault, read its 0x1001/0x603F by SDO, off the cycle and notifier."""

@@ -28,7 +28,8 @@ class Tracker:
     def close(self) -> None:
         self.driver.close()
 
-    def _tip(self) -> Any:
+    def tip(self) -> Any:
+        """(latest sample, the tip handle if it is valid else None)."""
         sample = self.driver.latest
         if sample is None or not sample.valid or len(sample.handles) <= self.cfg.handle:
             return sample, None
@@ -39,11 +40,11 @@ class Tracker:
 
     def last_valid(self) -> float | None:
         """Monotonic time of the latest sample if it is valid (liveness), else None."""
-        sample, handle = self._tip()
+        sample, handle = self.tip()
         return None if handle is None else sample.time_monotonic
 
     def status(self) -> dict[str, Any]:
-        sample, handle = self._tip()
+        sample, handle = self.tip()
         pose = None
         if handle is not None:
             p, q = self.registration.to_task(np.array(handle.position_mm),

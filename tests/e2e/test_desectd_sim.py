@@ -232,9 +232,16 @@ def test_the_daemon_reads_the_simulated_aurora_in_the_task_frame(daemon_sim) -> 
     assert err < 3.0, (seen, truth)                   # 0.48 mm RMS tracker + registration
     assert abs(np.linalg.norm(seen["quaternion"]) - 1.0) < 1e-6
     assert s["safety"]["liveness"]["tracker"]["alive"]
+    arm(daemon_sim)
+    daemon_sim.call("reset")
+    daemon_sim.call("enable")                         # enabled: the redundancy check runs
+    daemon_sim.call("jog", {"axis": "prox_90", "counts": 45056, "wait": True})
+    assert daemon_sim.call("status")["state"] == "ENABLED"   # model and tracker agree
     daemon_sim.call("sim.fault", {"kind": "tracker_unplug"})
     s = _tracker(daemon_sim, lambda s: not s["tracker"]["valid"])
     assert s["tracker"]["pose"] is None and s["tracker"]["reason"]   # never the last good pose
+    s = _tracker(daemon_sim, lambda s: s["state"] == "FAULT")
+    assert any(f["code"] == "redundancy" for f in s["faults"]), s["faults"]
     daemon_sim.call("sim.clear")
     _tracker(daemon_sim, lambda s: s["tracker"]["valid"])             # reconnected
     daemon_sim.call("sim.fault", {"kind": "tracker_garbage"})
