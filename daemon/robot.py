@@ -430,14 +430,16 @@ class Robot:
         if self._reset_requested:
             self._recover_drives()
             causes = self._causes_gone(now)
+            self.reset_blockers = causes
             if not causes and not any(a.drive.driver.resetting for a in self.axes):
-                self._reset_requested = False
                 self.latch.release()
                 self._latched_trips = self.latch.trips
                 self.faults.clear()
                 self.fault_info.clear()
                 self._set_state(RobotState.DISABLED)
-            self.reset_blockers = causes
+                # Last: an API waiting on reset_pending (read without the lock) must see the
+                # new state as soon as it sees the request done.
+                self._reset_requested = False
         if self.state is RobotState.ENABLING:
             if all(a.drive.driver.at_goal(Goal.ENABLED) for a in self.axes):
                 self._set_state(RobotState.ENABLED)
