@@ -324,7 +324,6 @@ class Robot:
                         self._command_axis(axis, goal, dt)
                     self._check_bending()
                     for axis in self.axes:
-                        axis.drive.target = axis.target
                         axis.drive.send(axis.last_cw, axis.target)
             if tick.index % self._heartbeat_every == 0:
                 self.network.send_message(self._master_hb_id, [0x05])   # our own heartbeat

@@ -96,11 +96,8 @@ class DriveAxis:
         self.nmt_state: int | None = None
         self.booted = threading.Event()
         self.last_emcy: EmcyRecord | None = None
-        self.emcy_count = 0
-        self.on_emcy: Callable[[DriveAxis, EmcyRecord], None] | None = None
         self.on_tpdo: Callable[[DriveAxis], None] | None = None
         self.mode = 0
-        self.target = 0
         self.node.nmt.add_heartbeat_callback(self._heartbeat)
         self.node.emcy.add_callback(self._emcy)
 
@@ -115,9 +112,6 @@ class DriveAxis:
         record = EmcyRecord(err.code, err.register, describe_emcy(err.code, err.register, err.data),
                             time.time(), time.monotonic())
         self.last_emcy = record
-        self.emcy_count += 1
-        if self.on_emcy is not None:
-            self.on_emcy(self, record)
 
     def _tpdo(self, pdo: Any) -> None:
         self.statusword = self._sw_var.raw
@@ -204,7 +198,6 @@ class DriveAxis:
         self._select_mode(report)
         self.position = self._read(0x6064)
         self.statusword = self._read(0x6041)
-        self.target = self.position
         return report
 
     def _select_mode(self, report: BringUpReport) -> None:
