@@ -22,17 +22,24 @@ def stopping_speed(distance: float, amax: float, dt: float) -> float:
 
 
 def step_towards(position: float, velocity: float, target: float, vmax: float, amax: float,
-                 dt: float) -> tuple[float, float]:
-    """One step of length ``dt``: the new (position, velocity); lands exactly on the target."""
+                 dt: float, snap: bool = True) -> tuple[float, float]:
+    """One step of length ``dt``: the new (position, velocity); lands exactly on the target.
+
+    ``snap=False`` never sets the velocity to zero on arrival (which can be a change of more
+    than ``amax * dt`` when the speed came from outside, e.g. a moving reference): every step
+    then changes the velocity by at most ``amax * dt`` and may overshoot a little instead.
+    """
     if dt <= 0.0:
         return position, velocity
     error = target - position
     if abs(error) <= 1e-9 * max(1.0, abs(target)) and abs(velocity) <= amax * dt:
-        return target, 0.0
+        return (target, 0.0) if snap else (position + velocity * dt, velocity)
     v_want = math.copysign(min(vmax, stopping_speed(abs(error), amax, dt)), error)
     dv = max(-amax * dt, min(amax * dt, v_want - velocity))
     velocity += dv
     position += velocity * dt
+    if not snap:
+        return position, velocity
     remaining = target - position
     if remaining * error <= 0.0 or abs(remaining) <= 1e-9 * max(1.0, abs(target)):
         return target, 0.0

@@ -122,6 +122,8 @@ class SafetyConfig:
                                        " + |commanded velocity| x this lag")
     following_cycles: int = _spec(5, lo=1, hi=1000, doc="cycles beyond the bound that latch FAULT")
     max_bend_deg: float = _spec(90.0, lo=1.0, hi=180.0, doc="per segment, on every command")
+    dome_radius_mm: float = _spec(30.0, lo=1.0, hi=500.0, doc="training dome base radius (paper φ60)")
+    dome_height_mm: float = _spec(45.0, lo=1.0, hi=500.0, doc="training dome height (paper 45)")
     redundancy_mm: float = _spec(15.0, lo=0.5, hi=200.0,
                                  doc="tracker vs model tip distance allowed while enabled")
     redundancy_latency_s: float = _spec(0.25, lo=0.01, hi=10.0,
@@ -158,6 +160,27 @@ class TrackerConfig:
 
 
 @dataclass(frozen=True)
+class ControllersConfig:
+    """The controller runner and the built-in controllers (controllers/, daemon/control.py)."""
+
+    active: str = _spec("jacobian", doc="active at start: jacobian, jacobian_cl, mpc or a model")
+    runner_hz: float = _spec(50.0, lo=1.0, hi=250.0, doc="the runner's tick; periods are rounded "
+                             "to whole ticks")
+    jacobian_hz: float = _spec(50.0, lo=1.0, hi=250.0)
+    mpc_hz: float = _spec(50.0, lo=1.0, hi=250.0)
+    mpc_horizon: int = _spec(10, lo=1, hi=100)
+    feedback_gain: float = _spec(0.3, lo=0.01, hi=0.99, doc="fraction of the tracker error "
+                                 "integrated per sample (jacobian_cl, hybrid)")
+    feedback_max_offset_mm: float = _spec(5.0, lo=0.0, hi=50.0)
+    feedback_max_offset_deg: float = _spec(10.0, lo=0.0, hi=90.0)
+    deadline_periods: float = _spec(5.0, lo=1.5, hi=100.0, doc="a controller feeding no target "
+                                    "for this many of its periods (+0.2 s) latches FAULT")
+    models_dir: str = _spec("", doc="ONNX models loaded at start, relative to this file; empty = none")
+    move_settle_s: float = _spec(0.3, lo=0.0, hi=10.0, doc="move_to keeps control this long "
+                                 "after the reference ends")
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """What ``desectd --sim`` asks of the simulator it starts."""
 
@@ -177,6 +200,7 @@ class Config:
     safety: SafetyConfig = _spec(factory=SafetyConfig)
     tracker: TrackerConfig = _spec(factory=TrackerConfig)
     kinematics: KinematicsConfig = _spec(factory=KinematicsConfig)
+    controllers: ControllersConfig = _spec(factory=ControllersConfig)
     sim: SimConfig = _spec(factory=SimConfig)
     log_level: Literal["debug", "info", "warning", "error"] = _spec("info")
     source: str = field(default="<memory>", metadata={"internal": True})

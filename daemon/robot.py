@@ -82,6 +82,22 @@ class Trapezoid:
                                                     self.vmax, self.amax, dt)
         return self.position
 
+    def track(self, reference: float, reference_velocity: float, dt: float) -> float:
+        """Follow a moving reference: the time-optimal step solved in the frame moving with
+        the reference, so a kink in the reference never asks more than ``amax`` (its velocity
+        jump is absorbed like an error) and a smooth one is followed without lag."""
+        rel_p, rel_v = step_towards(self.position - (reference - reference_velocity * dt),
+                                    self.velocity - reference_velocity, 0.0,
+                                    2.0 * self.vmax, self.amax, dt, snap=False)
+        velocity = max(-self.vmax, min(self.vmax, reference_velocity + rel_v))
+        if velocity == reference_velocity + rel_v:
+            self.position = reference + rel_p
+        else:                                   # at the speed limit: move at it
+            self.position += velocity * dt
+        self.velocity = velocity
+        self.goal = reference
+        return self.position
+
     def hold(self, position: float) -> None:
         self.position = self.goal = position
         self.velocity = 0.0
@@ -89,6 +105,46 @@ class Trapezoid:
     @property
     def moving(self) -> bool:
         return self.position != self.goal or self.velocity != 0.0
+
+
+class SetpointStream:
+    """Kinematic-axis goals from the controller runner, linearly interpolated per cycle.
+
+    The runner pushes the counts a controller wants reached one controller period later;
+    the cycle reads the interpolated value as each axis's trajectory goal, so the
+    velocity/acceleration-limited profile (and every limit after it) still shapes the
+    motion. ``deadline_s``: a stream not fed for that long is a missed inference deadline.
+    """
+
+    def __init__(self, start: list[float], deadline_s: float) -> None:
+        now = time.monotonic()
+        self._from = list(start)
+        self._to = list(start)
+        self._t0, self._duration = now, 1.0
+        self.last_push = now
+        self.deadline_s = deadline_s
+        self.pushes = 0
+
+    def value(self, i: int, now: float) -> float:
+        s = min(1.0, max(0.0, (now - self._t0) / self._duration))
+        return self._from[i] + s * (self._to[i] - self._from[i])
+
+    def velocity(self, i: int, now: float) -> float:
+        if not 0.0 <= now - self._t0 < self._duration:
+            return 0.0
+        return (self._to[i] - self._from[i]) / self._duration
+
+    def push(self, counts: list[float], duration_s: float) -> None:
+        now = time.monotonic()
+        self._from = [self.value(i, now) for i in range(len(self._to))]
+        self._to = list(counts)
+        self._t0, self._duration = now, max(duration_s, 1e-3)
+        self.last_push = now
+        self.pushes += 1
+
+    @property
+    def final(self) -> list[float]:
+        return list(self._to)
 
 
 class AxisRuntime:
@@ -110,6 +166,7 @@ class AxisRuntime:
         self.last_cw = 0
         self.lag_cycles = 0
         self.following = False          # this cycle's target comes from the trajectory (CSP)
+        self.stream_ref: tuple[float, float] | None = None   # (position, velocity) to track
 
 
 class Robot:
@@ -163,7 +220,11 @@ class Robot:
             [a.cfg.counts_per_unit for a in self._kinematic],
             config.safety.max_bend_deg) if len(self._kinematic) == len(KINEMATIC_AXES) else None
         self._bending_streak = 0
+        self._stream: SetpointStream | None = None
         self.liveness = Liveness()
+        self.liveness.register("controller", 1.0, "FAULT: the controller missed its inference "
+                               "deadline while driving the robot (the stream's own deadline)",
+                               self._stream_last_push)
         self._node_sources: dict[str, DriveAxis] = {}
         timeout_s = config.bus.node_heartbeat_timeout_ms / 1000.0
         for axis in self.axes:
@@ -260,6 +321,8 @@ class Robot:
             axis = self._by_name.get(name)
             if axis is None:
                 raise KeyError(name)
+            if self._stream is not None and axis in self._kinematic:
+                raise CommandError(f"jog of {name} refused: a task-space motion is running")
             start = axis.profile.goal
             goal = start + counts
             lo, hi = axis.cfg.min_counts, axis.cfg.max_counts
@@ -275,6 +338,55 @@ class Robot:
             if axis.drive.mode == MODE_PP:
                 axis.pp.request(int(goal))
             return {"axis": name, "from_counts": int(start), "to_counts": int(goal)}
+
+    def begin_stream(self, deadline_s: float) -> list[float]:
+        """Hand the kinematic axes to the controller runner; returns their present goals."""
+        with self._lock:
+            if self.state is not RobotState.ENABLED:
+                raise CommandError(f"task-space motion needs ENABLED, state is {self.state.value}")
+            if len(self._kinematic) != len(KINEMATIC_AXES):
+                raise CommandError("task-space motion needs all six kinematic axes configured")
+            if any(a.drive.mode == MODE_PP for a in self._kinematic):
+                raise CommandError("task-space motion needs CSP on the kinematic axes")
+            if self._stream is not None:
+                raise CommandError("a task-space motion is already running")
+            if any(a.profile.moving for a in self._kinematic):
+                raise CommandError("an axis is still moving (jog): wait for it to stop")
+            start = [a.profile.goal for a in self._kinematic]
+            self.liveness.set_deadline("controller", deadline_s)
+            self._stream = SetpointStream(start, deadline_s)
+            return start
+
+    def push_stream(self, counts: list[float], duration_s: float) -> bool:
+        """False when the stream has ended (a stop, a fault): the target is dropped."""
+        stream = self._stream
+        if stream is None:
+            return False
+        stream.push(counts, duration_s)
+        return True
+
+    def end_stream(self) -> None:
+        """Back to holding: each axis's goal becomes the stream's last target."""
+        with self._lock:
+            stream, self._stream = self._stream, None
+            if stream is not None:
+                for axis, goal in zip(self._kinematic, stream.final):
+                    axis.profile.goal = goal
+
+    @property
+    def streaming(self) -> bool:
+        return self._stream is not None
+
+    def _stream_last_push(self) -> float:
+        stream = self._stream
+        if stream is None or self.state is not RobotState.ENABLED:
+            return time.monotonic()          # not driven by a controller: nothing to miss
+        return stream.last_push
+
+    def kinematic_commands(self) -> tuple[list[float], list[int]]:
+        """Present trajectory goals and measured positions of the six kinematic axes."""
+        return ([a.profile.goal for a in self._kinematic],
+                [a.drive.position for a in self._kinematic])
 
     def axis_moving(self, name: str) -> bool:
         axis = self._by_name[name]
@@ -318,6 +430,7 @@ class Robot:
                 self._check_inputs(now)
                 self._advance_state(now)
                 dt = 1.0 / self.config.bus.cycle_hz
+                self._apply_stream(now)
                 with self.send_lock:                 # the latch is read under the send lock:
                     goal = self._axis_goal()         # a stop cannot slip in between
                     for axis in self.axes:
@@ -344,6 +457,16 @@ class Robot:
         self._bus_error_since = None
         if now - self._last_rx_time < 1.0 and tick.overrun_streak < 3:
             self._on_healthy_cycle()        # feeds the systemd watchdog
+
+    def _apply_stream(self, now: float) -> None:
+        """While ENABLED, the runner's interpolated targets are the kinematic axes' goals.
+        Leaving ENABLED ends the stream: after a stop nothing resumes by itself."""
+        stream = self._stream
+        if stream is not None and self.state is not RobotState.ENABLED:
+            self._stream = stream = None
+        for i, axis in enumerate(self._kinematic):
+            axis.stream_ref = None if stream is None else (stream.value(i, now),
+                                                           stream.velocity(i, now))
 
     def _check_inputs(self, now: float) -> None:
         bus = self.config.bus
@@ -372,6 +495,10 @@ class Robot:
         if any_fresh:
             self._last_rx_time = now
         for src in self.liveness.check(now):
+            if src.name == "controller":
+                self._fault_locked("controller_deadline", "the controller fed no target for "
+                                   f"more than {src.deadline_s:.2f} s while driving the robot")
+                continue
             d = self._node_sources.get(src.name)
             if d is not None:
                 self._fault_locked("node_silent", f"node {d.node_id} ({d.cfg.name}): no heartbeat "
@@ -481,7 +608,9 @@ class Robot:
                 cw |= axis.pp.bits(d.statusword)
                 axis.target = axis.pp.target
             else:
-                axis.target = self._limited(axis, axis.profile.step(dt))
+                ref = axis.stream_ref
+                wanted = axis.profile.step(dt) if ref is None else axis.profile.track(*ref, dt)
+                axis.target = self._limited(axis, wanted)
                 axis.following = True
         else:
             axis.profile.hold(float(d.position))   # bumpless: enable holds the measured position
@@ -533,6 +662,7 @@ class Robot:
                     "name": d.cfg.name, "node_id": d.node_id,
                     "cia402_state": d.driver.last_state.value if d.driver.last_state else None,
                     "position_counts": d.position, "target_counts": axis.target,
+                    "counts_per_unit": axis.cfg.counts_per_unit, "unit": axis.cfg.unit,
                     "statusword": d.statusword, "nmt_state": d.nmt_state,
                     "heartbeat_age_ms": None if age is None else round(age * 1000.0, 1),
                     "last_emcy": None if d.last_emcy is None else {

@@ -20,8 +20,12 @@ from typing import Any
 import canopen
 import structlog
 
+from controllers.base import ControlContext
 from daemon.api import ApiServer, RpcError, app_error, invalid_params, require
 from daemon.config import Config
+from daemon.control import ControllerRunner
+from daemon.controllers import FEEDBACK_KINDS, builtin_controllers, load_models_dir
+from daemon.motion_api import MotionApi
 from daemon.cycle import BusSyncClock, CycleThread
 from daemon.notify import SystemdNotifier
 from daemon.robot import CommandError, Robot, RobotState
@@ -36,6 +40,7 @@ from hal.emcy import describe_emcy
 from safety.blackbox import BlackBox
 from safety.estop import PendantListener
 from safety.pendant import CounterStore, Verifier, load_key
+from safety.workspace import BendingLimit, Dome
 
 log = structlog.get_logger(__name__)
 
@@ -110,6 +115,7 @@ class Daemon:
         self.cycle: CycleThread | None = None
         self.pendant: PendantListener | None = None
         self.tracker: Tracker | None = None
+        self.runner: ControllerRunner | None = None
         self.blackbox: BlackBox | None = None
         self.last_blackbox: str | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -157,6 +163,7 @@ class Daemon:
         self.cycle.start()
         if not await asyncio.to_thread(self.cycle.wait_cycles, 3, 2.0):
             raise RuntimeError("the control cycle did not start")
+        self.runner = await asyncio.to_thread(self._make_runner)
         self._register_api()
         await self.api.start()
         self.notifier.ready(f"{self.robot.state.value}: {len(drives)} drives up, motion disabled")
@@ -201,6 +208,8 @@ class Daemon:
             await self._wait(lambda: self._all_disabled(), 1.0)
             self.cycle.stop()
             self.network.sync.stop()
+        if self.runner is not None:
+            self.runner.stop()
         if self.pendant is not None:
             self.pendant.close()
         if self.tracker is not None:
@@ -226,6 +235,32 @@ class Daemon:
             self._loop.call_soon_threadsafe(self._broadcast_change)
             state = self.robot.state.value if self.robot else "?"
             self.notifier.status(f"state {state}")
+
+    def _tracker_pose(self) -> Any:
+        return None if self.tracker is None else self.tracker.task_pose()
+
+    def _make_runner(self) -> ControllerRunner | None:
+        """The controller runner with the built-ins and the configured models (thread:
+        loading a model validates it, which takes a while)."""
+        assert self.robot is not None
+        names = {a.name for a in self.config.axes}
+        if not names.issuperset(KINEMATIC_AXES):
+            log.warning("controllers.off", reason="the config lacks a kinematic axis")
+            return None
+        cfg = self.config.controllers
+        ctx = ControlContext.from_config(self.config)
+        runner = ControllerRunner(self.robot, ctx, cfg, self._tracker_pose,
+                                  on_change=self._signal_change)
+        for controller in builtin_controllers(ctx, cfg):
+            runner.add(controller)
+        if cfg.models_dir:
+            load_models_dir(runner, ctx, self.config.resolve(cfg.models_dir))
+        if cfg.active not in runner.controllers:
+            raise RuntimeError(f"controllers.active = {cfg.active!r} is not loaded "
+                               f"(loaded: {', '.join(sorted(runner.controllers))})")
+        runner.request_activate(cfg.active)
+        runner.start()
+        return runner
 
     def _make_tracker(self) -> Tracker | None:
         cfg = self.config.tracker
@@ -375,6 +410,13 @@ class Daemon:
         api.register("sim.info", self._api_sim_info)
         api.register("loop.reset_stats", self._api_reset_stats)
         api.register("sim.load", self._api_sim_load)
+        if self.runner is not None:
+            safety, ctx = self.config.safety, self.runner.ctx
+            MotionApi(self._robot(), self.runner, ctx,
+                      Dome(safety.dome_radius_mm, safety.dome_height_mm),
+                      BendingLimit(ctx.geometry, ctx.counts_per_unit, safety.max_bend_deg),
+                      self._wait, self.config.controllers.move_settle_s, FEEDBACK_KINDS,
+                      self._tracker_pose).register(api)
 
     def _status(self) -> dict[str, Any]:
         assert self.robot is not None and self.cycle is not None
@@ -384,7 +426,7 @@ class Daemon:
             **snap,
             "tracker": self.tracker.status() if self.tracker is not None
             else {"valid": False, "pose": None, "frame": "task", "reason": "no tracker configured"},
-            "controller": {"active": None},
+            "controller": self.runner.status() if self.runner is not None else {"active": None},
             "loop": {"rate_hz": stats.rate_hz, "cycles": stats.cycles,
                      "overruns": stats.overruns, "missed_deadlines": stats.missed_deadlines,
                      "period_p50_us": round(stats.period_p50_us, 1),
@@ -394,6 +436,9 @@ class Daemon:
             "telemetry": {"recording": None, "live_url": None},
             "safety": {"estop": self._estop_status(),
                        "liveness": self.robot.liveness.status(),
+                       "workspace": {"dome_radius_mm": self.config.safety.dome_radius_mm,
+                                     "dome_height_mm": self.config.safety.dome_height_mm,
+                                     "max_bend_deg": self.config.safety.max_bend_deg},
                        "blackbox": {"ring": str(self.blackbox.ring_path),
                                     "last_dump": self.last_blackbox}},
             "api": {"clients": self.api.connections},

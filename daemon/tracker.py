@@ -7,9 +7,12 @@ stale, corrupt, disconnected) is reported as such: the last good pose is never s
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
+
+from controllers.kinematics import quaternion_to_matrix
 
 from daemon.config import TrackerConfig
 from hal.aurora import AuroraDriver
@@ -42,6 +45,16 @@ class Tracker:
         """Monotonic time of the latest sample if it is valid (liveness), else None."""
         sample, handle = self.tip()
         return None if handle is None else sample.time_monotonic
+
+    def task_pose(self) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """(position mm, rotation matrix, age s) of the tip in the task frame, or None when
+        the latest sample is not valid (the controllers' feedback input)."""
+        sample, handle = self.tip()
+        if handle is None:
+            return None
+        p, q = self.registration.to_task(np.array(handle.position_mm), np.array(handle.quaternion))
+        return (np.asarray(p, dtype=float), quaternion_to_matrix(q),
+                time.monotonic() - sample.time_monotonic)
 
     def status(self) -> dict[str, Any]:
         sample, handle = self.tip()

@@ -38,6 +38,10 @@ class Liveness:
             raise ValueError(f"liveness source {name!r} registered twice")
         self._sources[name] = Source(name, deadline_s, reaction, last_seen)
 
+    def set_deadline(self, name: str, deadline_s: float) -> None:
+        """For sources whose deadline follows the present use (the active controller's rate)."""
+        self._sources[name].deadline_s = deadline_s
+
     def check(self, now: float | None = None) -> list[Source]:
         """Sources that went stale since the last check (each reported once per episode)."""
         now = time.monotonic() if now is None else now

@@ -13,7 +13,7 @@ import numpy as np
 
 from daemon.client import ApiClient, ApiError
 from daemon.cycle import _sleep_until
-from safety.pendant import PendantClient
+from tools.lib.daemonproc import release_pendant
 
 
 def timer_baseline(seconds: float, period_s: float) -> dict[str, float]:
@@ -45,22 +45,6 @@ def _rss_mib(pid: int) -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
-
-
-def release_pendant(client: ApiClient, key: bytes | None) -> None:
-    """Send ARM! (a keyed e-stop needs it before reset) and wait until the daemon saw it."""
-    estop = client.call("status")["safety"]["estop"]
-    if not estop["keyed"] or not estop["latched"]:
-        return
-    if key is None:
-        raise SystemExit("the daemon's e-stop is keyed: pass --key FILE")
-    pendant = PendantClient("127.0.0.1", estop["port"], key)
-    pendant.arm()
-    pendant.close()
-    for _ in range(1000):
-        if client.call("status")["safety"]["estop"]["armed"]:
-            return
-    raise SystemExit("the daemon did not take the ARM!: wrong key?")
 
 
 def run_cycle_bench(client: ApiClient, seconds: float, key: bytes | None,

@@ -11,6 +11,7 @@ import tempfile
 from collections.abc import Iterator
 
 from daemon.client import ApiClient, wait_for_daemon
+from safety.pendant import PendantClient
 from tools.lib.toolenv import ROOT
 
 
@@ -39,3 +40,29 @@ def daemon_client(socket_path: str | None, sim: bool, timeout: float = 60.0
                 except subprocess.TimeoutExpired:
                     proc.kill()
             log.close()
+
+
+def release_pendant(client: ApiClient, key: bytes | None) -> None:
+    """Send ARM! (a keyed e-stop needs it before reset) and wait until the daemon saw it."""
+    estop = client.call("status")["safety"]["estop"]
+    if not estop["keyed"] or not estop["latched"]:
+        return
+    if key is None:
+        raise SystemExit("the daemon's e-stop is keyed: pass --key FILE")
+    pendant = PendantClient("127.0.0.1", estop["port"], key)
+    pendant.arm()
+    pendant.close()
+    for _ in range(1000):
+        if client.call("status")["safety"]["estop"]["armed"]:
+            return
+    raise SystemExit("the daemon did not take the ARM!: wrong key?")
+
+
+def ready_robot(client: ApiClient, key: bytes | None) -> None:
+    """ESTOP/FAULT/DISABLED -> ENABLED: release the pendant, reset, enable (never forced
+    past a cause that is still there: the daemon refuses and the tool says why)."""
+    if client.call("status")["state"] == "ENABLED":
+        return
+    release_pendant(client, key)
+    client.call("reset")
+    client.call("enable")

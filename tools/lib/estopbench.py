@@ -15,7 +15,7 @@ import numpy as np
 
 from daemon.client import ApiClient, ApiError
 from safety.pendant import PendantClient
-from tools.lib.cyclebench import release_pendant
+from tools.lib.daemonproc import release_pendant
 
 QUICK_STOP = 0x02
 LOAD_S = 0.3          # CPU-bound load per trial, started just before the STOP

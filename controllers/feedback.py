@@ -1,0 +1,112 @@
+"""Closing the loop on the tracker: the model's error, measured, taken out of the target.
+
+The paper's future work. Wrapping a feed-forward controller (the Jacobian IK, or a learned
+model for the hybrid), this estimates at every fresh, valid tracker sample how far the real
+tip is from where the nominal model puts it at the measured motor positions,
+``offset = model pose - tracked pose`` (position and rotation vector, low-pass filtered), and
+asks the inner controller for the desired pose plus that offset. If the error were constant
+one sample would remove it; model error, hysteresis and drift change slowly with the pose,
+so they are removed at the tracker rate. Comparing against the model at the *measured*
+counts, rather than against the desired pose, keeps the command latency out of the loop
+(the estimate does not wind up while the robot is still on its way). Safety of the loop:
+
+* a missing, invalid or stale tracker sample never updates the offset (it holds, it is
+  never extrapolated), and nothing is ever computed from a last good pose;
+* the offset is clamped (``max_offset_mm``, ``max_offset_deg``): a wrong tracker can pull the
+  target only that far, and the daemon's redundancy check catches the disagreement;
+* the filter gain is a fraction per sample (< 1).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from controllers.base import ControlContext, Controller, ControlInput, ControllerError, Reference
+from controllers.kinematics import FloatArray, counts_to_joints, fk, pose_error, so3_exp
+
+
+@dataclass(frozen=True)
+class OffsetReference:
+    """The inner reference shifted by a task-space offset (position mm, rotation vector rad)."""
+
+    inner: Reference
+    dp: FloatArray
+    dw: FloatArray
+
+    @property
+    def end_time(self) -> float:
+        return self.inner.end_time
+
+    def pose(self, t: float) -> tuple[FloatArray, FloatArray]:
+        p, R = self.inner.pose(t)
+        return p + self.dp, so3_exp(self.dw) @ R
+
+
+class TrackerFeedback:
+    """``inner`` with an integrating tracker correction of its target."""
+
+    def __init__(self, inner: Controller, ctx: ControlContext, *, kind: str, name: str,
+                 gain: float = 0.3,
+                 max_offset_mm: float = 5.0, max_offset_deg: float = 10.0,
+                 max_age_s: float = 0.1) -> None:
+        if not 0.0 < gain < 1.0:
+            raise ValueError(f"gain must be in (0, 1), got {gain}")
+        self.inner, self.ctx, self.kind, self.name = inner, ctx, kind, name
+        self.period_s = inner.period_s
+        self.gain, self.max_age_s = gain, max_age_s
+        self.max_offset_mm, self.max_offset_rad = max_offset_mm, math.radians(max_offset_deg)
+        self.dp, self.dw = np.zeros(3), np.zeros(3)
+        self._last_sample_t: float | None = None
+        self.updates = 0
+        self.skipped = 0
+
+    def reset(self, inp: ControlInput) -> None:
+        """The offset is kept: it is the model's error near the present pose, which a new
+        motion (starting at the tracked tip) still has; dropping it would make the first
+        command jump by the offset. Construct a new instance to start from zero."""
+        self._last_sample_t = None
+        self.inner.reset(self._shifted(inp))
+
+    def step(self, inp: ControlInput) -> FloatArray:
+        self._update(inp)
+        return self.inner.step(self._shifted(inp))
+
+    def _shifted(self, inp: ControlInput) -> ControlInput:
+        return replace(inp, reference=OffsetReference(inp.reference, self.dp.copy(), self.dw.copy()))
+
+    def _update(self, inp: ControlInput) -> None:
+        """One filter step per fresh tracker sample; anything else holds the offset."""
+        if inp.tracker_position is None or inp.tracker_rotation is None or inp.tracker_age_s is None:
+            self.skipped += 1
+            return
+        sample_t = inp.t - inp.tracker_age_s
+        if inp.tracker_age_s > self.max_age_s or sample_t == self._last_sample_t:
+            self.skipped += 1
+            return
+        self._last_sample_t = sample_t
+        ctx = self.ctx
+        p_model, R_model = fk(counts_to_joints(inp.measured_counts, ctx.geometry,
+                                               ctx.counts_per_unit), ctx.geometry)
+        e = pose_error(p_model, R_model, inp.tracker_position, inp.tracker_rotation)
+        if not np.all(np.isfinite(e)):
+            raise ControllerError("non-finite tracker error")
+        g = self.gain
+        self.dp = _clamp((1.0 - g) * self.dp + g * e[:3], self.max_offset_mm)
+        self.dw = _clamp((1.0 - g) * self.dw + g * e[3:], self.max_offset_rad)
+        self.updates += 1
+
+    def describe(self) -> dict[str, Any]:
+        return {**self.inner.describe(), "name": self.name, "kind": self.kind,
+                "feedforward": self.inner.name, "gain": self.gain,
+                "offset_mm": [round(float(v), 4) for v in self.dp],
+                "offset_deg": [round(math.degrees(float(v)), 4) for v in self.dw],
+                "tracker_updates": self.updates, "tracker_skipped": self.skipped}
+
+
+def _clamp(v: FloatArray, limit: float) -> FloatArray:
+    n = float(np.linalg.norm(v))
+    return v * (limit / n) if n > limit else v

@@ -1,0 +1,80 @@
+"""Tracker feedback: the model's error from fresh valid samples only, clamped, out of the target."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers.base import ControlContext, ControlInput, HoldReference
+from controllers.feedback import TrackerFeedback
+from controllers.kinematics import ik, joints_to_counts
+from daemon.config import load_config
+
+CTX = ControlContext.from_config(load_config("config/sim.toml"))
+
+
+class Recording:
+    """Inner controller that remembers the desired pose it was asked for."""
+
+    name, kind, period_s = "ff", "jacobian", 0.02
+
+    def __init__(self) -> None:
+        self.asked: list[np.ndarray] = []
+
+    def reset(self, inp) -> None:
+        pass
+
+    def step(self, inp):
+        self.asked.append(inp.reference.pose(inp.t + self.period_s)[0])
+        return inp.commanded_counts
+
+    def describe(self) -> dict:
+        return {"name": self.name}
+
+
+REF = HoldReference(np.array([0.0, 10.0, 0.0]), np.eye(3))
+# Measured counts at which the nominal model puts the tip exactly on REF.
+AT_REF = joints_to_counts(ik(REF.position, REF.rotation, np.zeros(6), CTX.geometry)[0],
+                          CTX.geometry, CTX.counts_per_unit)
+
+
+def _inp(t: float, seen=None, age: float = 0.01) -> ControlInput:
+    return ControlInput(t=t, reference=REF, measured_counts=AT_REF, history=np.zeros((1, 6)),
+                        history_period_s=0.02,
+                        tracker_position=None if seen is None else np.asarray(seen, float),
+                        tracker_rotation=None if seen is None else np.eye(3),
+                        tracker_age_s=None if seen is None else age)
+
+
+def test_a_fresh_sample_moves_the_target_against_the_model_error() -> None:
+    inner = Recording()
+    fb = TrackerFeedback(inner, CTX, kind="jacobian_cl", name="cl", gain=0.5)
+    fb.step(_inp(1.0, seen=[1.0, 10.0, 0.0]))             # the tip is 1 mm further +X than the model
+    assert inner.asked[-1] == pytest.approx([-0.5, 10.0, 0.0], abs=1e-6)
+    fb.step(_inp(1.0, seen=[1.0, 10.0, 0.0]))             # the same sample again: no update
+    assert inner.asked[-1] == pytest.approx([-0.5, 10.0, 0.0], abs=1e-6) and fb.skipped == 1
+    for k in range(30):                                    # a constant error: the offset settles on it
+        fb.step(_inp(2.0 + k * 0.05, seen=[1.0, 10.0, 0.0]))
+    assert inner.asked[-1] == pytest.approx([-1.0, 10.0, 0.0], abs=1e-6)
+
+
+def test_invalid_or_stale_samples_hold_the_offset() -> None:
+    inner = Recording()
+    fb = TrackerFeedback(inner, CTX, kind="jacobian_cl", name="cl", gain=0.5, max_age_s=0.1)
+    fb.step(_inp(1.0, seen=[1.0, 10.0, 0.0]))
+    fb.step(_inp(1.1))                                    # tracker invalid
+    fb.step(_inp(1.2, seen=[5.0, 10.0, 0.0], age=0.5))    # stale
+    assert inner.asked[-1] == pytest.approx([-0.5, 10.0, 0.0], abs=1e-6) and fb.updates == 1
+
+
+def test_the_offset_is_clamped() -> None:
+    inner = Recording()
+    fb = TrackerFeedback(inner, CTX, kind="jacobian_cl", name="cl", gain=0.9, max_offset_mm=2.0)
+    for k in range(20):
+        fb.step(_inp(1.0 + k * 0.05, seen=[10.0, 10.0, 0.0]))
+    assert np.linalg.norm(inner.asked[-1] - REF.position) == pytest.approx(2.0, abs=1e-6)
+
+
+def test_gain_outside_zero_one_is_refused() -> None:
+    with pytest.raises(ValueError, match="gain"):
+        TrackerFeedback(Recording(), CTX, kind="hybrid", name="h", gain=1.0)
