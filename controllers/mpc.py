@@ -60,8 +60,8 @@ class MpcController:
     chatter at the velocity limit (period-2 cycles); with 0.5 none of 60 random wild cases did,
     and the preview keeps the lag small (5 mm circle in 2 s: ~0.02 mm RMS on the nominal model,
     against ~0.23 mm with N = 1).
-    ``max_iter``, ``eps`` (OSQP's absolute and relative tolerance in z units: 1e-3 of one step
-    is ~0.2 um of slider stroke) and ``time_limit_s`` (seconds) bound each solve; a step whose
+    ``max_iter``, ``eps`` (OSQP's absolute and relative tolerance in units of one step: 1e-3 of
+    one is ~0.2 um of slider stroke) and ``time_limit_s`` (seconds) bound each solve; a step whose
     solve (warm, then once cold) ends neither "solved" nor "solved inaccurate" raises
     ControllerError instead of sending a guess.
     """
@@ -214,7 +214,7 @@ class _HessianPattern:
         self._rows, self._cols, self._n = r[order], c[order], n
         self._r6, self._c6 = self._rows % 6, self._cols % 6
         same = block[self._rows] == block[self._cols]
-        penalised = np.where(block[self._rows] == horizon - 1, 1.0, 2.0)   # z_i and z_{i+1}
+        penalised = np.where(block[self._rows] == horizon - 1, 1.0, 2.0)   # w_i in z_i, z_i+1
         self._diag = same.astype(float)
         self._const = np.where(same, penalised, -1.0) * Pz[self._r6, self._c6]
 

@@ -1,0 +1,85 @@
+"""The model card: a Markdown page next to each .onnx saying what it was trained on, how,
+and how well, so a model file found later can be judged without re-running anything."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from controllers.learned_io import METADATA_KEY
+
+KIND_NAMES = {"fnn": "FNN (flattened window)", "lstm": "LSTM", "gru": "GRU"}
+
+
+def _row(cells: list[Any]) -> str:
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
+def model_card(meta: dict[str, Any], onnx_name: str, dataset_path: str,
+               command_line: str) -> str:
+    v, t, axes = meta["validation"], meta["training"], meta["axes"]
+    metrics = [_row(["axis", "unit", "val MAE (counts)", "test MAE (counts)",
+                     "val MAE (unit)", "test MAE (unit)", "hold-previous val MAE (counts)"]),
+               _row(["---"] * 7)]
+    for i, axis in enumerate(axes):
+        metrics.append(_row([axis, meta["units"][i], f"{v['val_mae_counts'][i]:.1f}",
+                             f"{v['test_mae_counts'][i]:.1f}", f"{v['val_mae_units'][i]:.4f}",
+                             f"{v['test_mae_units'][i]:.4f}",
+                             f"{v['val_hold_mae_counts'][i]:.1f}"]))
+    metrics.append(_row(["mean", "", f"{v['val_mae_counts_mean']:.1f}",
+                         f"{v['test_mae_counts_mean']:.1f}", "", "",
+                         f"{v['val_hold_mae_counts_mean']:.1f}"]))
+    return "\n".join([
+        f"# {onnx_name}",
+        "",
+        f"Learned controller, {KIND_NAMES[meta['kind']]}: desired pose and the previous "
+        f"{meta['history']} commands in, motor counts out (metadata key `{METADATA_KEY}`).",
+        "",
+        "## Data",
+        "",
+        f"- dataset: `{dataset_path}`",
+        f"- sha256: `{meta['dataset_sha256']}`",
+        f"- samples: {meta['dataset_samples']} at {1.0 / meta['sample_period_s']:g} Hz "
+        f"(period {meta['sample_period_s']:g} s)",
+        f"- twin params hash: `{meta['twin_params_hash'] or 'n/a'}`",
+        f"- split (contiguous sample blocks, train/val/test): {meta['split_blocks']}; "
+        f"windows {v['train_samples']} / {v['val_samples']} / {v['test_samples']}",
+        "",
+        "## Architecture",
+        "",
+        f"- {KIND_NAMES[meta['kind']]}, {meta['layers']} layers x {meta['hidden']} hidden",
+        f"- input `{meta['input_name']}` (batch, {meta['history']}, "
+        f"{len(meta['input_features'])}) float32, raw units; output `{meta['output_name']}` "
+        f"(batch, {len(meta['output_features'])}) float32 counts",
+        "- network input per row: the row and its difference to the row before, each "
+        "normalised per feature (training split)",
+        "- output u_k = u_{k-1} + delta_std * net(.) + delta_mean; constants in metadata "
+        "`normalisation`",
+        "",
+        "## Training",
+        "",
+        f"- {t['optimizer']}, lr {t['lr']:g}, batch {t['batch']}, weight decay "
+        f"{t['weight_decay']:g}, up to {t['epochs_max']} epochs, seed {t['seed']}, "
+        f"torch threads {t['threads']}",
+        f"- loss: {t['loss']}; early stopping: {t['early_stopping']}, patience {t['patience']}",
+        f"- ran {v['epochs']} epochs, best (restored) epoch {v['best_epoch']}, "
+        f"{v['seconds_per_epoch']:.3f} s/epoch",
+        f"- validation loss {v['val_loss']:.5f}, validation MAE {v['val_mae_normalised']:.5f} "
+        "(normalised delta)",
+        "",
+        "## Metrics",
+        "",
+        *metrics,
+        "",
+        "## Provenance",
+        "",
+        f"- trained at {meta['trained_at']} with torch {meta['torch_version']}, "
+        f"code {meta['code_version']}",
+        f"- command: `{command_line}`",
+        "",
+    ])
+
+
+def write_model_card(path: str | Path, meta: dict[str, Any], onnx_name: str,
+                     dataset_path: str, command_line: str) -> None:
+    Path(path).write_text(model_card(meta, onnx_name, dataset_path, command_line))

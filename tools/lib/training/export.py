@@ -1,0 +1,164 @@
+"""Metadata and the ONNX file of a trained controller.
+
+One self-contained file (no external data) with a dynamic batch axis and the learned_io
+metadata JSON under ``METADATA_KEY``, so the runner needs nothing but the .onnx. The file is
+written under a temporary name, checked in onnxruntime against the eager module, and only
+then renamed: an export that does not reproduce the module never reaches ``--out``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import os
+import subprocess
+import warnings
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime
+import torch
+
+from controllers.dataset import Dataset
+from controllers.kinematics import KINEMATIC_AXES
+from controllers.learned_io import (
+    FEATURE_NAMES,
+    FORMAT_VERSION,
+    HISTORY,
+    INPUT_NAME,
+    METADATA_KEY,
+    OUTPUT_NAME,
+    check_metadata,
+    encode_metadata,
+)
+from tools.lib.toolenv import ROOT
+from tools.lib.training.data import AXIS_UNITS, Split
+from tools.lib.training.loop import TrainConfig, TrainResult
+from tools.lib.training.metrics import as_tensor, count_mae, hold_previous_mae, predict
+from tools.lib.training.models import Controller
+
+OPSET = 18
+PROBE_WINDOWS = 64
+RTOL = 1e-6             # float32 rounding of u_{k-1} + delta (counts reach ~7e5)
+ATOL_STEPS = 1e-3       # plus 0.1 % of a typical step (delta_std) per axis
+
+
+def code_version() -> str:
+    """``git describe`` of this checkout, "unknown" outside one."""
+    try:
+        out = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+
+
+def validation_summary(model: Controller, split: Split, counts_per_unit: list[float],
+                       result: TrainResult) -> dict[str, Any]:
+    """metadata["validation"]: errors per axis in counts and in mm / deg, and the run."""
+    scale = np.abs(np.asarray(counts_per_unit, dtype=float))
+    out: dict[str, Any] = {}
+    for name in ("val", "test"):
+        w = getattr(split, name)
+        mae = count_mae(model, w)
+        out[f"{name}_mae_counts"] = mae.tolist()
+        out[f"{name}_mae_counts_mean"] = float(mae.mean())
+        out[f"{name}_mae_units"] = (mae / scale).tolist()
+        hold = hold_previous_mae(w)
+        out[f"{name}_hold_mae_counts"] = hold.tolist()
+        out[f"{name}_hold_mae_counts_mean"] = float(hold.mean())
+        out[f"{name}_samples"] = len(w)
+    out.update(train_samples=len(split.train), val_loss=result.best_val_loss,
+               val_mae_normalised=result.best_val_mae, epochs=result.epochs,
+               best_epoch=result.best_epoch, seconds_per_epoch=result.seconds_per_epoch)
+    return out
+
+
+def build_metadata(model: Controller, ds: Dataset, dataset_path: str | Path, split: Split,
+                   cfg: TrainConfig, result: TrainResult) -> dict[str, Any]:
+    """Everything learned_io requires plus what the model card and a later audit need."""
+    counts_per_unit = [float(c) for c in ds.meta["counts_per_unit"]]
+    meta = {
+        "format_version": FORMAT_VERSION, "kind": model.kind,
+        "input_name": INPUT_NAME, "output_name": OUTPUT_NAME, "history": HISTORY,
+        "sample_period_s": float(ds.sample_period_s), "input_features": list(FEATURE_NAMES),
+        "output_features": [f"{a}_counts" for a in KINEMATIC_AXES],
+        "axes": list(KINEMATIC_AXES), "counts_per_unit": counts_per_unit,
+        "units": list(AXIS_UNITS), "normalisation": model.norm.to_dict(),
+        "dataset_sha256": ds.sha256, "dataset_file": Path(dataset_path).name,
+        "dataset_samples": len(ds), "twin_params_hash": str(ds.meta.get("twin_params_hash", "")),
+        "split_blocks": [list(b) for b in split.blocks],
+        "code_version": code_version(), "hidden": model.hidden, "layers": model.layers,
+        "training": {"epochs_max": cfg.epochs, "patience": cfg.patience, "batch": cfg.batch,
+                     "lr": cfg.lr, "weight_decay": cfg.weight_decay, "seed": cfg.seed,
+                     "optimizer": "Adam", "loss": "MSE of normalised delta",
+                     "early_stopping": "validation MAE of normalised delta",
+                     "threads": torch.get_num_threads()},
+        "validation": validation_summary(model, split, counts_per_unit, result),
+        "trained_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "torch_version": torch.__version__,
+    }
+    return check_metadata(meta)
+
+
+def probe_batch(split: Split) -> np.ndarray:
+    """Real windows for export and verification (at least 4, so no batch size is baked in)."""
+    X = split.val.X
+    return X[np.arange(max(4, min(PROBE_WINDOWS, len(X)))) % len(X)].astype(np.float32)
+
+
+def export_onnx(model: Controller, path: str | Path, meta: dict[str, Any],
+                probe: np.ndarray) -> None:
+    """Write ``path`` (single file, dynamic batch, metadata) and verify it; RuntimeError if
+    onnxruntime disagrees with the eager module."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    model.eval()
+    try:
+        proto = _to_onnx(model, as_tensor(probe))
+        proto.metadata_props.add(key=METADATA_KEY, value=encode_metadata(meta))
+        onnx.save_model(proto, tmp, save_as_external_data=False)
+        onnx.checker.check_model(str(tmp))
+        verify(tmp, model, probe)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _to_onnx(model: Controller, example: torch.Tensor) -> onnx.ModelProto:
+    """The exporter's graph, its progress chatter and deprecation warnings kept off the
+    console (they are about torch internals, not about this model)."""
+    log = logging.getLogger("torch.onnx")
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            program = torch.onnx.export(
+                model, (example,), None, input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
+                opset_version=OPSET, dynamo=True, external_data=False, verbose=False,
+                dynamic_shapes=({0: torch.export.Dim("batch")},))
+    finally:
+        log.setLevel(level)
+    return program.model_proto
+
+
+def verify(path: str | Path, model: Controller, probe: np.ndarray) -> None:
+    """onnxruntime == eager on the probe batch and on its first window alone (batch 1), and
+    the stored metadata passes check_metadata."""
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    check_metadata(json.loads(session.get_modelmeta().custom_metadata_map[METADATA_KEY]))
+    atol = ATOL_STEPS * model.norm.delta_std
+    for batch in (probe, probe[:1]):
+        got = session.run([OUTPUT_NAME], {INPUT_NAME: batch})[0]
+        want = predict(model, as_tensor(batch)).numpy()
+        if got.shape != want.shape or not np.all(np.abs(got - want)
+                                                 <= atol + RTOL * np.abs(want)):
+            worst = float(np.max(np.abs(got - want))) if got.shape == want.shape else np.nan
+            raise RuntimeError(f"{path}: onnxruntime output differs from PyTorch "
+                               f"(batch {len(batch)}, worst {worst:.4g} counts)")

@@ -1,0 +1,119 @@
+"""The FNN, LSTM and GRU controllers, wrapped so the module maps raw windows to raw counts.
+
+Why the wrapper conditions inputs and outputs (all constants from the training split, held
+as buffers, so they are part of the exported graph and the ONNX takes raw units):
+
+* output as a delta: commands are large (up to ~7e5 counts) while one 0.2 s step moves a few
+  thousand, so regressing absolute counts would spend the network's precision on
+  reproducing u_{k-1}. The module returns ``u_k = u_{k-1} + delta_std * net(.) + delta_mean``.
+* input per feature: each window row normalised by the training mean/std of that feature,
+  plus the row-to-row differences normalised the same way (``diff_mean``/``diff_std``; zero
+  in the first row). What sets the next command is mostly a *change* (desired pose vs the
+  last measured one, the last command step), which in absolute normalised units is a small
+  difference of two numbers near 1; given explicitly, the 4x128 GRU reached a ~5x lower
+  validation MAE after 12 epochs on twin data, and tiny models stop overfitting absolute
+  positions. The network's input per row is thus ``2 * STEP_FEATURES`` wide.
+"""
+
+from __future__ import annotations
+
+from dataclasses import astuple, dataclass, fields
+
+import numpy as np
+import torch
+from torch import nn
+
+from controllers.learned_io import COUNT_FEATURES, HISTORY, POSE_FEATURES, STEP_FEATURES
+
+STD_FLOOR = 1e-6        # a feature constant in the training split is left unscaled (std 1)
+NET_FEATURES = 2 * STEP_FEATURES
+
+
+def previous_counts(X: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+    """u_{k-1} of each window: the count columns of its last row."""
+    return X[..., -1, POSE_FEATURES:]
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    input_mean: np.ndarray      # (STEP_FEATURES,) window rows
+    input_std: np.ndarray
+    diff_mean: np.ndarray       # (STEP_FEATURES,) differences of consecutive rows
+    diff_std: np.ndarray
+    delta_mean: np.ndarray      # (COUNT_FEATURES,) u_k - u_{k-1}
+    delta_std: np.ndarray
+
+    @classmethod
+    def fit(cls, X: np.ndarray, Y: np.ndarray) -> Normalisation:
+        """Per-feature statistics of training windows X and targets Y."""
+        rows = X.reshape(-1, STEP_FEATURES)
+        diffs = np.diff(X, axis=1).reshape(-1, STEP_FEATURES)
+        delta = Y - previous_counts(X)
+        return cls(rows.mean(0), _std(rows), diffs.mean(0), _std(diffs),
+                   delta.mean(0), _std(delta))
+
+    def delta_target(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        """The normalised delta the network is trained to output (float64)."""
+        return (Y - previous_counts(X) - self.delta_mean) / self.delta_std
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {f.name: [float(v) for v in value]
+                for f, value in zip(fields(self), astuple(self))}
+
+
+def _std(a: np.ndarray) -> np.ndarray:
+    s = a.std(0)
+    return np.where(s < STD_FLOOR, 1.0, s)
+
+
+class FNN(nn.Module):
+    """Memoryless: ``layers`` Linear+ReLU blocks of ``hidden`` on the flattened window."""
+
+    def __init__(self, hidden: int, layers: int) -> None:
+        super().__init__()
+        blocks: list[nn.Module] = [nn.Flatten()]
+        width = HISTORY * NET_FEATURES
+        for _ in range(layers):
+            blocks += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        blocks.append(nn.Linear(width, COUNT_FEATURES))
+        self.net = nn.Sequential(*blocks)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class Recurrent(nn.Module):
+    """Stacked GRU or LSTM over the window's rows; a Linear head on the last step."""
+
+    def __init__(self, kind: str, hidden: int, layers: int) -> None:
+        super().__init__()
+        cell = {"gru": nn.GRU, "lstm": nn.LSTM}[kind]
+        self.rnn = cell(NET_FEATURES, hidden, num_layers=layers, batch_first=True)
+        self.head = nn.Linear(hidden, COUNT_FEATURES)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out, _ = self.rnn(x)
+        return self.head(out[:, -1])
+
+
+class Controller(nn.Module):
+    """Raw window (batch, HISTORY, 15) in, raw counts (batch, 6) out."""
+
+    def __init__(self, kind: str, hidden: int, layers: int, norm: Normalisation) -> None:
+        super().__init__()
+        self.kind, self.hidden, self.layers, self.norm = kind, hidden, layers, norm
+        self.net = FNN(hidden, layers) if kind == "fnn" else Recurrent(kind, hidden, layers)
+        for name, value in norm.to_dict().items():
+            self.register_buffer(name, torch.tensor(value, dtype=torch.float32))
+
+    def normalised_delta(self, x: torch.Tensor) -> torch.Tensor:
+        """The network's output before de-normalisation: what the loss sees."""
+        rows = (x - self.input_mean) / self.input_std
+        diffs = (x[:, 1:] - x[:, :-1] - self.diff_mean) / self.diff_std
+        diffs = torch.cat([torch.zeros_like(diffs[:, :1]), diffs], dim=1)
+        return self.net(torch.cat([rows, diffs], dim=-1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (previous_counts(x) + self.normalised_delta(x) * self.delta_std
+                + self.delta_mean)
