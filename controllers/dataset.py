@@ -58,13 +58,17 @@ class Dataset:
     def sample_period_s(self) -> float:
         return 1.0 / float(self.meta["rate_hz"])
 
-    def pose_features(self) -> np.ndarray:
-        """(N, 9) features of the measured poses (rows not usable hold zeros)."""
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Measured positions (N, 3) and rotations (N, 3, 3); rows without a valid tracker
+        sample hold the home pose (they are never usable)."""
         q = np.where(self.arrays["tracker_valid"][:, None], self.arrays["tracker_quaternion"],
                      np.array([1.0, 0.0, 0.0, 0.0]))
         R = np.stack([quaternion_to_matrix(row) for row in q]) if len(q) else np.zeros((0, 3, 3))
-        p = np.nan_to_num(self.arrays["tracker_position"])
-        return pose_features(p, R)
+        return np.nan_to_num(self.arrays["tracker_position"]), R
+
+    def pose_features(self) -> np.ndarray:
+        """(N, 9) features of the measured poses."""
+        return pose_features(*self.poses())
 
 
 def validate(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:

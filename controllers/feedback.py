@@ -14,7 +14,9 @@ counts, rather than against the desired pose, keeps the command latency out of t
   never extrapolated), and nothing is ever computed from a last good pose;
 * the offset is clamped (``max_offset_mm``, ``max_offset_deg``): a wrong tracker can pull the
   target only that far, and the daemon's redundancy check catches the disagreement;
-* the filter gain is a fraction per sample (< 1).
+* the filter gain is a fraction per sample (< 1), and the offset moves at most
+  ``max_rate_mm_s`` / ``max_rate_deg_s``: a correction never asks the feed-forward for a step
+  its velocity limits cannot follow.
 """
 
 from __future__ import annotations
@@ -52,13 +54,15 @@ class TrackerFeedback:
     def __init__(self, inner: Controller, ctx: ControlContext, *, kind: str, name: str,
                  gain: float = 0.3,
                  max_offset_mm: float = 5.0, max_offset_deg: float = 10.0,
-                 max_age_s: float = 0.1) -> None:
+                 max_age_s: float = 0.1, max_rate_mm_s: float = 2.0,
+                 max_rate_deg_s: float = 4.0) -> None:
         if not 0.0 < gain < 1.0:
             raise ValueError(f"gain must be in (0, 1), got {gain}")
         self.inner, self.ctx, self.kind, self.name = inner, ctx, kind, name
         self.period_s = inner.period_s
         self.gain, self.max_age_s = gain, max_age_s
         self.max_offset_mm, self.max_offset_rad = max_offset_mm, math.radians(max_offset_deg)
+        self.max_rate_mm_s, self.max_rate_rad_s = max_rate_mm_s, math.radians(max_rate_deg_s)
         self.dp, self.dw = np.zeros(3), np.zeros(3)
         self._last_sample_t: float | None = None
         self.updates = 0
@@ -87,6 +91,7 @@ class TrackerFeedback:
         if inp.tracker_age_s > self.max_age_s or sample_t == self._last_sample_t:
             self.skipped += 1
             return
+        since = self.period_s if self._last_sample_t is None else sample_t - self._last_sample_t
         self._last_sample_t = sample_t
         ctx = self.ctx
         p_model, R_model = fk(counts_to_joints(inp.measured_counts, ctx.geometry,
@@ -95,8 +100,11 @@ class TrackerFeedback:
         if not np.all(np.isfinite(e)):
             raise ControllerError("non-finite tracker error")
         g = self.gain
-        self.dp = _clamp((1.0 - g) * self.dp + g * e[:3], self.max_offset_mm)
-        self.dw = _clamp((1.0 - g) * self.dw + g * e[3:], self.max_offset_rad)
+        dt = max(since, 0.0)
+        self.dp = _clamp(self.dp + _clamp(g * (e[:3] - self.dp), self.max_rate_mm_s * dt),
+                         self.max_offset_mm)
+        self.dw = _clamp(self.dw + _clamp(g * (e[3:] - self.dw), self.max_rate_rad_s * dt),
+                         self.max_offset_rad)
         self.updates += 1
 
     def describe(self) -> dict[str, Any]:

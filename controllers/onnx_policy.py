@@ -154,12 +154,23 @@ def _check_scaling(path: Path, meta: dict[str, Any], ctx: ControlContext) -> Non
                          f"match this robot's {ctx.counts_per_unit.tolist()}")
 
 
+def _check_geometry(path: Path, meta: dict[str, Any], ctx: ControlContext) -> None:
+    """The window's nominal counts come from this daemon's model: it must be the model's."""
+    mine = ctx.geometry.to_dict()
+    theirs = meta["geometry"]
+    if set(theirs) != set(mine) or not all(
+            np.isclose(float(theirs[k]), mine[k], rtol=1e-9, atol=1e-12) for k in mine):
+        raise ModelError(f"{path}: trained with nominal geometry {theirs}, this robot's is {mine}")
+
+
 def rest_window(counts: FloatArray, ctx: ControlContext) -> FloatArray:
-    """The window of a robot at rest at ``counts`` asked to hold its own model pose."""
+    """The window of a robot at rest at ``counts`` asked to hold its own model pose (whose
+    nominal counts are ``counts`` themselves)."""
     p, R = fk(counts_to_joints(counts, ctx.geometry, ctx.counts_per_unit.tolist()), ctx.geometry)
     w = np.empty(WINDOW_SHAPE)
     w[:, : io.POSE_FEATURES] = io.pose_features(p, R)
-    w[:, io.POSE_FEATURES:] = counts
+    w[:, io.NOMINAL] = counts
+    w[:, io.PREVIOUS] = counts
     return w
 
 
@@ -205,6 +216,7 @@ def load_model(path: str | Path, ctx: ControlContext) -> OnnxModel:
     meta = _read_metadata(p, session)
     batch_one = _check_signature(p, session, meta)
     _check_scaling(p, meta, ctx)
+    _check_geometry(p, meta, ctx)
     model = OnnxModel(p, hashlib.sha256(data).hexdigest(), session, meta, batch_one)
     _probe(p, model, ctx)
     return model
@@ -213,9 +225,11 @@ def load_model(path: str | Path, ctx: ControlContext) -> OnnxModel:
 class LearnedController:
     """A learned model as a :class:`~controllers.base.Controller`.
 
-    Window row i (i = 0..4) holds the reference pose at ``t + period - (4 - i)·period`` and
-    the command at ``t - (4 - i)·period``, so the last row pairs the target pose with the
-    command now executing, as in training (:mod:`controllers.learned_io`).
+    Window row i (i = 0..4) holds the reference pose at ``t + period - (4 - i)·period``, its
+    nominal counts and the command at ``t - (4 - i)·period``, so the last row pairs the
+    target pose with the command now executing, as in training (:mod:`controllers.learned_io`).
+    The nominal counts are solved per step (inverse kinematics, each row warm-started at the
+    one before, the first at the present command: one or two iterations each).
     """
 
     def __init__(self, model: OnnxModel, ctx: ControlContext, *, name: str | None = None,
@@ -244,7 +258,11 @@ class LearnedController:
         poses = [inp.reference.pose(inp.t + dt) for dt in self._pose_dt]
         w[:, : io.POSE_FEATURES] = io.pose_features(np.array([p for p, _ in poses]),
                                                  np.array([R for _, R in poses]))
-        w[:, io.POSE_FEATURES:] = inp.history_at(self.period_s, io.HISTORY)
+        ctx = self._ctx
+        w[:, io.NOMINAL] = io.nominal_counts([p for p, _ in poses], [R for _, R in poses],
+                                             ctx.geometry, ctx.counts_per_unit, ctx.joint_limits,
+                                             inp.commanded_counts)
+        w[:, io.PREVIOUS] = inp.history_at(self.period_s, io.HISTORY)
         return w
 
     def _trip(self, problem: str) -> ControllerError:

@@ -42,5 +42,8 @@ def step_towards(position: float, velocity: float, target: float, vmax: float, a
         return position, velocity
     remaining = target - position
     if remaining * error <= 0.0 or abs(remaining) <= 1e-9 * max(1.0, abs(target)):
-        return target, 0.0
+        if abs(velocity) <= amax * dt * (1.0 + 1e-9):
+            return target, 0.0
+        # Arrived faster than one braking step (the target moved towards us): no snap to
+        # rest, which would be a deceleration above amax; overshoot and brake back instead.
     return position, velocity

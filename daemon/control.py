@@ -10,8 +10,8 @@ The cycle never waits for a controller, and a controller that stops feeding the 
   measured history first (bumpless), then replaces the old one; no cycle is involved.
 * A shadow controller steps beside the active one on the same inputs, drives nothing, and
   its divergence from the active output is kept for ``status``.
-* Fallback chain on a failed step (exception, non-finite or oversize output, a step that
-  overran its period): the active controller → the Jacobian controller → hold (the motion
+* Fallback chain on a failed step (exception, non-finite or oversize output, ten steps in
+  a row that overran their period): the active controller → the Jacobian controller → hold (the motion
   ends with an error and the axes hold their last target) → FAULT if even the stream goes
   unfed. Each step is logged.
 """
@@ -38,6 +38,10 @@ log = structlog.get_logger(__name__)
 
 HISTORY_S = 5.0                  # commanded-counts history kept for warm-ups
 FALLBACK = "jacobian"
+LATE_STEPS_FAIL = 10             # steps in a row over their period = a controller that cannot
+#                                  keep up (late steps are still used: a stalled or starved
+#                                  vCPU delays a few; the stream's own deadline in the cycle
+#                                  catches a real hang)
 TrackerPose = Callable[[], "tuple[FloatArray, FloatArray, float] | None"]   # (p, R, age_s)
 
 
@@ -139,6 +143,7 @@ class ControllerRunner:
         self.late_ticks = 0
         self.fallbacks: list[dict[str, Any]] = []
         self.swap_errors: dict[str, str] = {}      # name -> why its last activation was refused
+        self._late_steps: dict[str, int] = {}      # consecutive overrunning steps per controller
         self.last_tick: float | None = None
         self._lock = threading.Lock()
         self._pending_active: tuple[Controller, threading.Event] | None = None
@@ -339,9 +344,12 @@ class ControllerRunner:
         if out.shape != (6,) or not np.all(np.isfinite(out)):
             raise ControllerError(f"output is not 6 finite counts: {out!r}")
         period = self.period_ticks(controller) * self.tick_s
-        if took > period:
-            raise ControllerError(f"step took {took * 1e3:.1f} ms, more than its period "
-                                  f"{period * 1e3:.0f} ms (inference deadline)")
+        late = self._late_steps.get(controller.name, 0) + 1 if took > period else 0
+        self._late_steps[controller.name] = late
+        if late >= LATE_STEPS_FAIL:
+            raise ControllerError(f"{late} steps in a row took longer than the period "
+                                  f"{period * 1e3:.0f} ms (last {took * 1e3:.1f} ms: inference "
+                                  "deadline)")
         step = np.abs(out - inp.commanded_counts)
         room = self.ctx.max_counts_per_s * period * 1.05
         if np.any(step > room):
@@ -419,6 +427,7 @@ class ControllerRunner:
                                                    **self.divergence.summary()},
             "motion": None if motion is None else {
                 "label": motion.label, "running": not motion.done.is_set(),
+                "reference_t0": getattr(motion.reference or motion.path, "t0", None),
                 "controller": motion.controller, "steps": motion.steps, "error": motion.error},
             "fallbacks": list(self.fallbacks[-5:]),
             "runner": {"rate_hz": self.cfg.runner_hz, "ticks": self.ticks,

@@ -340,7 +340,9 @@ class Robot:
             return {"axis": name, "from_counts": int(start), "to_counts": int(goal)}
 
     def begin_stream(self, deadline_s: float) -> list[float]:
-        """Hand the kinematic axes to the controller runner; returns their present goals."""
+        """Hand the kinematic axes to the controller runner; returns their present goals.
+        An axis still on its way (a jog, the end of the last motion) is taken over where it
+        is: the profile tracks the stream from its present position and speed."""
         with self._lock:
             if self.state is not RobotState.ENABLED:
                 raise CommandError(f"task-space motion needs ENABLED, state is {self.state.value}")
@@ -350,8 +352,6 @@ class Robot:
                 raise CommandError("task-space motion needs CSP on the kinematic axes")
             if self._stream is not None:
                 raise CommandError("a task-space motion is already running")
-            if any(a.profile.moving for a in self._kinematic):
-                raise CommandError("an axis is still moving (jog): wait for it to stop")
             start = [a.profile.goal for a in self._kinematic]
             self.liveness.set_deadline("controller", deadline_s)
             self._stream = SetpointStream(start, deadline_s)

@@ -29,6 +29,7 @@ def metadata(ctx: ControlContext, **overrides: Any) -> dict[str, Any]:
         "input_features": list(io.FEATURE_NAMES),
         "output_features": [f"{a}_counts" for a in KINEMATIC_AXES],
         "axes": list(KINEMATIC_AXES), "counts_per_unit": ctx.counts_per_unit.tolist(),
+        "geometry": ctx.geometry.to_dict(),
         "normalisation": {"input_mean": [0.0] * io.STEP_FEATURES,
                           "input_std": [1.0] * io.STEP_FEATURES},
         "dataset_sha256": "ab" * 32, "code_version": "test", "trained_at": "2025-01-01T00:00:00Z",
@@ -56,15 +57,15 @@ def hold_model(meta: dict[str, Any] | None, *, offset: Sequence[float] = (0.0,) 
                input_shape: Sequence[int | str] = ("batch", io.HISTORY, io.STEP_FEATURES),
                output_shape: Sequence[int | str] = ("batch", io.COUNT_FEATURES),
                elem_type: int = TensorProto.FLOAT) -> onnx.ModelProto:
-    """counts = window[:, -1, 9:15] + offset: the last previous command (plus a bias).
+    """counts = window[:, -1, PREVIOUS] + offset: the last previous command (plus a bias).
 
     With ``nan_beyond_mm`` the output is NaN where the target x exceeds it (a fault that
     load probes near home do not see). The other arguments break the contract on purpose.
     """
     dtype = helper.tensor_dtype_to_np_dtype(elem_type)
     n_out = len(offset)
-    inits = [_const("last", -1, np.int64), _const("starts", [io.POSE_FEATURES], np.int64),
-             _const("ends", [io.POSE_FEATURES + n_out], np.int64),
+    inits = [_const("last", -1, np.int64), _const("starts", [io.PREVIOUS.start], np.int64),
+             _const("ends", [io.PREVIOUS.start + n_out], np.int64),
              _const("axes", [1], np.int64), _const("offset", offset, dtype)]
     nodes = [helper.make_node("Gather", [input_name, "last"], ["row"], axis=1),
              helper.make_node("Slice", ["row", "starts", "ends", "axes"], ["prev"])]
@@ -101,8 +102,8 @@ def gru_model(meta: dict[str, Any], *, layers: int = 4, hidden: int = 128, seed:
     scale = np.full(io.STEP_FEATURES, 1 / 22528, dtype=np.float32)  # counts -> mm
     scale[: io.POSE_FEATURES] = [0.05] * 3 + [1.0] * 6
     inits = [_const("in_scale", scale), _const("last", -1, np.int64),
-             _const("starts", [io.POSE_FEATURES], np.int64),
-             _const("ends", [io.STEP_FEATURES], np.int64), _const("axes", [1], np.int64),
+             _const("starts", [io.PREVIOUS.start], np.int64),
+             _const("ends", [io.PREVIOUS.stop], np.int64), _const("axes", [1], np.int64),
              _const("ax0", [0], np.int64), _const("ax1", [1], np.int64),
              _const("w_out", rng.uniform(-k, k, (hidden, io.COUNT_FEATURES))),
              _const("b_out", rng.uniform(-k, k, io.COUNT_FEATURES)),

@@ -32,6 +32,7 @@ class Recording:
         return {"name": self.name}
 
 
+FAST = {"max_rate_mm_s": 1e6, "max_rate_deg_s": 1e6}     # no rate limit: the filter alone
 REF = HoldReference(np.array([0.0, 10.0, 0.0]), np.eye(3))
 # Measured counts at which the nominal model puts the tip exactly on REF.
 AT_REF = joints_to_counts(ik(REF.position, REF.rotation, np.zeros(6), CTX.geometry)[0],
@@ -48,7 +49,7 @@ def _inp(t: float, seen=None, age: float = 0.01) -> ControlInput:
 
 def test_a_fresh_sample_moves_the_target_against_the_model_error() -> None:
     inner = Recording()
-    fb = TrackerFeedback(inner, CTX, kind="jacobian_cl", name="cl", gain=0.5)
+    fb = TrackerFeedback(inner, CTX, kind="jacobian_cl", name="cl", gain=0.5, **FAST)
     fb.step(_inp(1.0, seen=[1.0, 10.0, 0.0]))             # the tip is 1 mm further +X than the model
     assert inner.asked[-1] == pytest.approx([-0.5, 10.0, 0.0], abs=1e-6)
     fb.step(_inp(1.0, seen=[1.0, 10.0, 0.0]))             # the same sample again: no update
@@ -60,7 +61,8 @@ def test_a_fresh_sample_moves_the_target_against_the_model_error() -> None:
 
 def test_invalid_or_stale_samples_hold_the_offset() -> None:
     inner = Recording()
-    fb = TrackerFeedback(inner, CTX, kind="jacobian_cl", name="cl", gain=0.5, max_age_s=0.1)
+    fb = TrackerFeedback(inner, CTX, kind="jacobian_cl", name="cl", gain=0.5, max_age_s=0.1,
+                         **FAST)
     fb.step(_inp(1.0, seen=[1.0, 10.0, 0.0]))
     fb.step(_inp(1.1))                                    # tracker invalid
     fb.step(_inp(1.2, seen=[5.0, 10.0, 0.0], age=0.5))    # stale
@@ -69,7 +71,8 @@ def test_invalid_or_stale_samples_hold_the_offset() -> None:
 
 def test_the_offset_is_clamped() -> None:
     inner = Recording()
-    fb = TrackerFeedback(inner, CTX, kind="jacobian_cl", name="cl", gain=0.9, max_offset_mm=2.0)
+    fb = TrackerFeedback(inner, CTX, kind="jacobian_cl", name="cl", gain=0.9, max_offset_mm=2.0,
+                         **FAST)
     for k in range(20):
         fb.step(_inp(1.0 + k * 0.05, seen=[10.0, 10.0, 0.0]))
     assert np.linalg.norm(inner.asked[-1] - REF.position) == pytest.approx(2.0, abs=1e-6)
@@ -78,3 +81,12 @@ def test_the_offset_is_clamped() -> None:
 def test_gain_outside_zero_one_is_refused() -> None:
     with pytest.raises(ValueError, match="gain"):
         TrackerFeedback(Recording(), CTX, kind="hybrid", name="h", gain=1.0)
+
+
+def test_the_offset_moves_no_faster_than_its_rate_limit() -> None:
+    inner = Recording()
+    fb = TrackerFeedback(inner, CTX, kind="hybrid", name="h", gain=0.9, max_rate_mm_s=2.0)
+    for k in range(10):                                   # 40 Hz samples, a 3 mm error
+        fb.step(_inp(1.0 + k * 0.025, seen=[3.0, 10.0, 0.0]))
+    moved = np.abs(np.diff([a[0] for a in inner.asked]))
+    assert np.all(moved <= 2.0 * 0.025 + 1e-9) and inner.asked[-1][0] < -0.4

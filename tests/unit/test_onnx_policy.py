@@ -81,7 +81,7 @@ def test_runs_single_and_batched(tmp_path: Path) -> None:
     model = load(tmp_path, build.hold_model(build.metadata(CTX), offset=[1, 2, 3, 4, 5, 6]))
     windows = np.random.default_rng(1).uniform(-1000, 1000, (3, io.HISTORY, io.STEP_FEATURES))
     windows = np.round(windows)
-    expected = windows[:, -1, io.POSE_FEATURES:] + [1, 2, 3, 4, 5, 6]
+    expected = windows[:, -1, io.PREVIOUS] + [1, 2, 3, 4, 5, 6]
     single = model.run(windows[0])
     assert single.shape == (1, 6) and single.dtype == np.float32
     np.testing.assert_array_equal(single[0], expected[0])
@@ -91,10 +91,11 @@ def test_runs_single_and_batched(tmp_path: Path) -> None:
 
 
 def test_fixed_batch_of_one_runs_batches_sample_by_sample(tmp_path: Path) -> None:
-    model = load(tmp_path, build.hold_model(build.metadata(CTX), input_shape=(1, 5, 15),
+    model = load(tmp_path, build.hold_model(build.metadata(CTX),
+                                            input_shape=(1, 5, io.STEP_FEATURES),
                                             output_shape=(1, 6)))
-    windows = np.arange(2 * 5 * 15, dtype=float).reshape(2, 5, 15)
-    np.testing.assert_array_equal(model.run(windows), windows[:, -1, 9:])
+    windows = np.arange(2 * 5 * io.STEP_FEATURES, dtype=float).reshape(2, 5, io.STEP_FEATURES)
+    np.testing.assert_array_equal(model.run(windows), windows[:, -1, io.PREVIOUS])
 
 
 def test_gru_sized_model_loads_and_steps(tmp_path: Path) -> None:
@@ -178,7 +179,7 @@ def test_metadata_names_other_tensors(tmp_path: Path) -> None:
         load(tmp_path, build.hold_model(build.metadata(CTX, input_name="x")))
 
 
-@pytest.mark.parametrize("shape", [("batch", 4, 15), ("batch", 5, 16)])
+@pytest.mark.parametrize("shape", [("batch", 4, io.STEP_FEATURES), ("batch", 5, 16)])
 def test_wrong_input_shape(tmp_path: Path, shape: tuple[Any, ...]) -> None:
     with pytest.raises(ModelError, match="input 'window' has shape"):
         load(tmp_path, build.hold_model(build.metadata(CTX), input_shape=shape))
@@ -192,7 +193,7 @@ def test_wrong_output_shape(tmp_path: Path) -> None:
 
 def test_fixed_batch_other_than_one(tmp_path: Path) -> None:
     with pytest.raises(ModelError, match="fixed batch of 8"):
-        load(tmp_path, build.hold_model(build.metadata(CTX), input_shape=(8, 5, 15),
+        load(tmp_path, build.hold_model(build.metadata(CTX), input_shape=(8, 5, io.STEP_FEATURES),
                                         output_shape=(8, 6)))
 
 
@@ -235,17 +236,21 @@ def test_reset_builds_the_window_of_the_training_layout(tmp_path: Path) -> None:
     inp = control_input(history, LineReference(), t)
     ctl.reset(inp)
     ref = LineReference()
-    for i in range(io.HISTORY):
-        p, R = ref.pose(t + PERIOD - (4 - i) * PERIOD)         # row 4: the target pose
+    poses = [ref.pose(t + PERIOD - (4 - i) * PERIOD) for i in range(io.HISTORY)]   # row 4: target
+    for i, (p, R) in enumerate(poses):
         np.testing.assert_allclose(ctl.window[i, :9], np.concatenate([p, R[:, 0], R[:, 1]]))
-        np.testing.assert_array_equal(ctl.window[i, 9:], history[-1 - STRIDE * (4 - i)])
+        np.testing.assert_array_equal(ctl.window[i, io.PREVIOUS], history[-1 - STRIDE * (4 - i)])
+    nominal = io.nominal_counts([p for p, _ in poses], [R for _, R in poses], CTX.geometry,
+                                CTX.counts_per_unit, CTX.joint_limits, history[-1])
+    np.testing.assert_allclose(ctl.window[:, io.NOMINAL], nominal)
 
 
 def test_reset_with_a_short_history_repeats_the_oldest_command(tmp_path: Path) -> None:
     ctl = controller(tmp_path)
     history = np.array([[1.0] * 6, [2.0] * 6, [3.0] * 6])
     ctl.reset(control_input(history))
-    np.testing.assert_array_equal(ctl.window[:, 9:], [[1.0] * 6] * 4 + [[3.0] * 6])
+    np.testing.assert_array_equal(ctl.window[:, io.PREVIOUS], [[1.0] * 6] * 4 + [[3.0] * 6])
+    np.testing.assert_allclose(ctl.window[:, io.NOMINAL], 0.0, atol=5.0)    # the home pose
     np.testing.assert_array_equal(ctl.window[:, :9], [[0, 0, 0, 1, 0, 0, 0, 1, 0]] * 5)
 
 

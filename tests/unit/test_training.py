@@ -22,6 +22,7 @@ import onnxruntime
 import pytest
 import torch
 
+from controllers.base import ControlContext
 from controllers.dataset import Dataset, load, save
 from controllers.kinematics import KINEMATIC_AXES
 from controllers.learned_io import (
@@ -30,15 +31,17 @@ from controllers.learned_io import (
     KINDS,
     METADATA_KEY,
     OUTPUT_NAME,
+    PREVIOUS,
     check_metadata,
 )
+from daemon.config import load_config
 from hal.sim.twin import DEFAULT_PARAMS_PATH, Twin, TwinParams
 from tools.lib.toolenv import ROOT
 from tools.lib.training import ablation, cli
 from tools.lib.training.data import SPLITS, Split, dataset_windows, split_blocks, truncate
 from tools.lib.training.export import build_metadata, export_onnx, probe_batch, verify
-from tools.lib.training.loop import TrainConfig, fit, train_model
-from tools.lib.training.metrics import count_mae, hold_previous_mae
+from tools.lib.training.loop import TrainConfig, fit, history_sigma, perturb_history, train_model
+from tools.lib.training.metrics import count_mae, hold_previous_mae, nominal_mae
 from tools.lib.training.models import Controller, Normalisation
 
 RATE_HZ = 5.0
@@ -47,6 +50,8 @@ DROPOUT = slice(300, 303)           # tracker lost for three samples
 # amplitude (counts) of the trajectory per axis: 3 mm sliders, 40 deg rotation, 5 mm insertion
 AMPLITUDE = np.array([3.0, 3.0, 2.0, 2.0, 40.0, 5.0])
 TINY = {"hidden": 16, "layers": 1}
+CPU = np.array([22528.0] * 4 + [125.156, 22528.0])     # config/sim.toml, as the twin
+CTX = ControlContext.from_config(load_config(ROOT / "config" / "sim.toml"))
 
 
 def smooth_trajectory(rng: np.random.Generator, n: int, counts_per_unit: np.ndarray
@@ -97,7 +102,7 @@ def ds(dataset_path: Path) -> Dataset:
 
 @pytest.fixture(scope="module")
 def split(ds: Dataset) -> Split:
-    return split_blocks(dataset_windows(ds), len(ds))
+    return split_blocks(dataset_windows(ds, CTX), len(ds))
 
 
 @pytest.fixture(autouse=True)
@@ -115,7 +120,7 @@ def window_samples(targets: np.ndarray) -> set[int]:
 
 
 def test_split_blocks_are_contiguous_and_share_no_sample(ds: Dataset, split: Split) -> None:
-    all_windows = dataset_windows(ds)
+    all_windows = dataset_windows(ds, CTX)
     used = [window_samples(getattr(split, name).targets) for name in SPLITS]
     for (lo, hi), samples in zip(split.blocks, used):
         assert min(samples) >= lo and max(samples) < hi
@@ -128,10 +133,24 @@ def test_split_blocks_are_contiguous_and_share_no_sample(ds: Dataset, split: Spl
     assert not window_samples(split.train.targets) & set(range(300, 303))
 
 
+def test_history_perturbation_shifts_only_the_commands_one_offset_per_window(split: Split) -> None:
+    sigma = history_sigma(TrainConfig(), CPU)
+    out = perturb_history(split.train, sigma, np.random.default_rng(0))
+    shift = out.X[:, :, PREVIOUS] - split.train.X[:, :, PREVIOUS]
+    assert np.array_equal(out.X[:, :, :PREVIOUS.start], split.train.X[:, :, :PREVIOUS.start])
+    assert np.allclose(shift, shift[:, :1])                      # the same offset in every row
+    assert np.allclose(shift[:, 0].std(0) / sigma, 1.0, atol=0.15)
+    assert np.array_equal(out.Y, split.train.Y)
+    assert perturb_history(split.train, history_sigma(TrainConfig(history_noise=0.0), CPU),
+                           np.random.default_rng(0)) is split.train
+    with pytest.raises(ValueError, match="counts_per_unit"):
+        history_sigma(TrainConfig(), None)
+
+
 def test_split_rejects_a_recording_too_short_for_three_blocks(ds: Dataset) -> None:
     short = truncate(ds, 40)
     with pytest.raises(ValueError, match="too short"):
-        split_blocks(dataset_windows(short), len(short))
+        split_blocks(dataset_windows(short, CTX), len(short))
 
 
 def test_normalisation_maps_training_deltas_to_zero_mean_unit_std(split: Split) -> None:
@@ -144,15 +163,15 @@ def test_normalisation_maps_training_deltas_to_zero_mean_unit_std(split: Split) 
 
 
 @pytest.mark.parametrize("kind", KINDS)
-def test_training_beats_holding_the_previous_command(kind: str, split: Split) -> None:
+def test_training_beats_the_nominal_model(kind: str, split: Split) -> None:
     torch.manual_seed(0)
     untrained = Controller(kind, **TINY, norm=Normalisation.fit(split.train.X, split.train.Y))
     model, result = train_model(kind, **TINY, split=split,
                                 cfg=TrainConfig(epochs=40, patience=40, lr=1e-2),
-                                progress=False)
-    trained = count_mae(model, split.val)
+                                counts_per_unit=CPU, progress=False)
+    trained, nominal = count_mae(model, split.val), nominal_mae(split.val)
     assert np.all(trained < count_mae(untrained, split.val))     # same seeded initial weights
-    assert np.all(trained < 0.75 * hold_previous_mae(split.val))
+    assert np.all(trained < nominal) and trained.mean() < 0.8 * nominal.mean()
 
 
 def test_early_stopping_stops_after_patience_epochs_without_improvement(split: Split) -> None:
@@ -169,7 +188,9 @@ def test_early_stopping_stops_after_patience_epochs_without_improvement(split: S
 
 def test_early_stopping_restores_the_best_epoch(split: Split) -> None:
     model, result = train_model("fnn", **TINY, split=split,
-                                cfg=TrainConfig(epochs=30, patience=3, lr=3e-2), progress=False)
+                                cfg=TrainConfig(epochs=30, patience=3, lr=3e-2, history_noise=0.0),
+                                counts_per_unit=CPU,
+                                progress=False)
     assert result.best_val_mae == min(result.val_mae)
     out = fit(model, split.train, split.val, TrainConfig(epochs=1, lr=0.0), progress=False)
     assert out.val_mae[0] == pytest.approx(result.best_val_mae, rel=1e-6)
@@ -177,8 +198,8 @@ def test_early_stopping_restores_the_best_epoch(split: Split) -> None:
 
 def test_same_seed_same_run(split: Split) -> None:
     cfg = TrainConfig(epochs=3, patience=3, seed=7)
-    a = train_model("gru", **TINY, split=split, cfg=cfg, progress=False)
-    b = train_model("gru", **TINY, split=split, cfg=cfg, progress=False)
+    a = train_model("gru", **TINY, split=split, cfg=cfg, counts_per_unit=CPU, progress=False)
+    b = train_model("gru", **TINY, split=split, cfg=cfg, counts_per_unit=CPU, progress=False)
     assert a[1].train_loss == b[1].train_loss and a[1].val_mae == b[1].val_mae
     for (ka, va), (kb, vb) in zip(a[0].state_dict().items(), b[0].state_dict().items()):
         assert ka == kb and torch.equal(va, vb)
@@ -188,8 +209,9 @@ def test_same_seed_same_run(split: Split) -> None:
 def test_onnx_round_trip(kind: str, ds: Dataset, dataset_path: Path, split: Split,
                          tmp_path: Path) -> None:
     cfg = TrainConfig(epochs=2)
-    model, result = train_model(kind, hidden=16, layers=2, split=split, cfg=cfg, progress=False)
-    meta = build_metadata(model, ds, dataset_path, split, cfg, result)
+    model, result = train_model(kind, hidden=16, layers=2, split=split, cfg=cfg,
+                                counts_per_unit=CPU, progress=False)
+    meta = build_metadata(model, ds, dataset_path, split, cfg, result, CTX.geometry.to_dict())
     path = tmp_path / f"{kind}.onnx"
     export_onnx(model, path, meta, probe_batch(split))
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"{kind}.onnx"]   # no external data

@@ -23,11 +23,12 @@ def grid() -> list[tuple[str, int, int]]:
     return [(k, h, n) for n, h, k in itertools.product(LAYERS, HIDDEN, KINDS)]
 
 
-def run_ablation(split: Split, cfg: TrainConfig, progress: bool = True,
-                 configs: list[tuple[str, int, int]] | None = None) -> list[dict[str, Any]]:
+def run_ablation(split: Split, cfg: TrainConfig, counts_per_unit: Any = None,
+                 progress: bool = True, configs: list[tuple[str, int, int]] | None = None
+                 ) -> list[dict[str, Any]]:
     rows = []
     for kind, hidden, layers in configs if configs is not None else grid():
-        model, result = train_model(kind, hidden, layers, split, cfg, progress)
+        model, result = train_model(kind, hidden, layers, split, cfg, counts_per_unit, progress)
         rows.append({"kind": kind, "hidden": hidden, "layers": layers,
                      "best_val_loss": result.best_val_loss, "val_mae": result.best_val_mae,
                      "val_mae_counts": count_mae(model, split.val).tolist(),

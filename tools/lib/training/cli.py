@@ -10,9 +10,12 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import torch
 
+from controllers.base import ControlContext
 from controllers.dataset import Dataset, load
+from daemon.config import load_config
 from controllers.learned_io import KINDS
 from tools.lib.training.ablation import markdown_table, run_ablation, write_ablation
 from tools.lib.training.card import write_model_card
@@ -20,6 +23,7 @@ from tools.lib.training.data import Split, dataset_windows, split_blocks, trunca
 from tools.lib.training.export import build_metadata, export_onnx, probe_batch
 from tools.lib.training.loop import TrainConfig, train_model
 from tools.lib.training.plotting import loss_curve
+from tools.lib.toolenv import ROOT
 
 PROG = "tools/train"
 USAGE_ERROR = 2
@@ -70,6 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="epochs without a lower validation MAE before stopping")
     p.add_argument("--batch", type=_positive_int, default=64)
     p.add_argument("--lr", type=_float_at_least(0.0, strict=True), default=1e-3)
+    p.add_argument("--config", default=str(ROOT / "config" / "sim.toml"),
+                   help="daemon config whose nominal kinematics and limits the model is for "
+                        "(default config/sim.toml)")
+    p.add_argument("--history-noise", type=_float_at_least(0.0, strict=False), default=1.0,
+                   help="scale of the command-history perturbation for closed-loop robustness "
+                        "(0 = the paper's plain teacher forcing; see docs/controllers.md)")
     p.add_argument("--weight-decay", type=_float_at_least(0.0, strict=False), default=1e-5,
                    help="Adam L2 penalty")
     p.add_argument("--seed", type=int, default=0)
@@ -98,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         ds = truncate(load(args.data), args.max_samples)
-        split = split_blocks(dataset_windows(ds), len(ds))
+        ctx = ControlContext.from_config(load_config(args.config))
+        split = split_blocks(dataset_windows(ds, ctx), len(ds))
     except ValueError as exc:
         return _fail(str(exc))
     out = Path(args.out)
@@ -109,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"cannot create {folder}: {exc}")
     torch.set_num_threads(args.threads)
     cfg = TrainConfig(epochs=args.epochs, patience=args.patience, batch=args.batch, lr=args.lr,
-                      weight_decay=args.weight_decay, seed=args.seed)
+                      weight_decay=args.weight_decay, seed=args.seed,
+                      history_noise=args.history_noise)
     sizes = split.sizes()
     print(f"{args.data}: {len(ds)} samples, windows train/val/test {sizes['train']}/"
           f"{sizes['val']}/{sizes['test']}, torch threads {torch.get_num_threads()}")
@@ -117,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         return _ablation(args, ds, split, cfg)
     command = shlex.join([PROG, *argv])
     for kind in KINDS if args.kind == "all" else (args.kind,):
-        _train_one(args, kind, ds, split, cfg, out, command)
+        _train_one(args, kind, ds, split, cfg, out, command, ctx)
     return 0
 
 
@@ -128,10 +140,11 @@ def _stem(args: argparse.Namespace, kind: str) -> str:
 
 
 def _train_one(args: argparse.Namespace, kind: str, ds: Dataset, split: Split,
-               cfg: TrainConfig, out: Path, command: str) -> None:
+               cfg: TrainConfig, out: Path, command: str, ctx: ControlContext) -> None:
     model, result = train_model(kind, args.hidden, args.layers, split, cfg,
+                                np.asarray(ds.meta["counts_per_unit"]),
                                 progress=not args.no_progress)
-    meta = build_metadata(model, ds, args.data, split, cfg, result)
+    meta = build_metadata(model, ds, args.data, split, cfg, result, ctx.geometry.to_dict())
     stem = _stem(args, kind)
     onnx_path = out / f"{stem}.onnx"
     export_onnx(model, onnx_path, meta, probe_batch(split))
@@ -151,7 +164,8 @@ def _ablation_json(args: argparse.Namespace) -> Path:
 
 def _ablation(args: argparse.Namespace, ds: Dataset, split: Split, cfg: TrainConfig) -> int:
     cfg = dataclasses.replace(cfg, epochs=args.ablation_epochs or cfg.epochs)
-    rows = run_ablation(split, cfg, progress=not args.no_progress)
+    rows = run_ablation(split, cfg, np.asarray(ds.meta["counts_per_unit"]),
+                        progress=not args.no_progress)
     json_path = _ablation_json(args)
     settings = {**dataclasses.asdict(cfg), "dataset": str(args.data),
                 "dataset_sha256": ds.sha256, "windows": split.sizes(),

@@ -15,7 +15,8 @@ import numpy as np
 
 from controllers.dataset import Dataset
 from controllers.kinematics import KINEMATIC_AXES
-from controllers.learned_io import HISTORY, training_windows
+from controllers.base import ControlContext
+from controllers.learned_io import HISTORY, nominal_counts, training_windows
 
 SPLITS = ("train", "val", "test")
 FRACTIONS = (0.7, 0.2, 0.1)                  # paper: 14280 / 4080 / 2040 of 20400 samples
@@ -60,9 +61,12 @@ def truncate(ds: Dataset, max_samples: int | None) -> Dataset:
     return Dataset({k: v[:max_samples] for k, v in ds.arrays.items()}, ds.meta, ds.sha256)
 
 
-def dataset_windows(ds: Dataset) -> Windows:
-    """Every window the dataset's usable rows allow (commanded counts are the targets)."""
-    X, Y, targets = training_windows(ds.pose_features(), ds.arrays["commanded_counts"],
+def dataset_windows(ds: Dataset, ctx: ControlContext) -> Windows:
+    """Every window the dataset's usable rows allow (commanded counts are the targets), with
+    the nominal counts of each measured pose from ``ctx``'s model (the daemon's)."""
+    p, R = ds.poses()
+    nominal = nominal_counts(p, R, ctx.geometry, ctx.counts_per_unit, ctx.joint_limits)
+    X, Y, targets = training_windows(ds.pose_features(), nominal, ds.arrays["commanded_counts"],
                                      ds.arrays["usable"])
     return Windows(X, Y, targets)
 

@@ -80,7 +80,8 @@ def validation_summary(model: Controller, split: Split, counts_per_unit: list[fl
 
 
 def build_metadata(model: Controller, ds: Dataset, dataset_path: str | Path, split: Split,
-                   cfg: TrainConfig, result: TrainResult) -> dict[str, Any]:
+                   cfg: TrainConfig, result: TrainResult, geometry: dict[str, float]
+                   ) -> dict[str, Any]:
     """Everything learned_io requires plus what the model card and a later audit need."""
     counts_per_unit = [float(c) for c in ds.meta["counts_per_unit"]]
     meta = {
@@ -89,6 +90,7 @@ def build_metadata(model: Controller, ds: Dataset, dataset_path: str | Path, spl
         "sample_period_s": float(ds.sample_period_s), "input_features": list(FEATURE_NAMES),
         "output_features": [f"{a}_counts" for a in KINEMATIC_AXES],
         "axes": list(KINEMATIC_AXES), "counts_per_unit": counts_per_unit,
+        "geometry": dict(geometry),
         "units": list(AXIS_UNITS), "normalisation": model.norm.to_dict(),
         "dataset_sha256": ds.sha256, "dataset_file": Path(dataset_path).name,
         "dataset_samples": len(ds), "twin_params_hash": str(ds.meta.get("twin_params_hash", "")),
@@ -96,6 +98,7 @@ def build_metadata(model: Controller, ds: Dataset, dataset_path: str | Path, spl
         "code_version": code_version(), "hidden": model.hidden, "layers": model.layers,
         "training": {"epochs_max": cfg.epochs, "patience": cfg.patience, "batch": cfg.batch,
                      "lr": cfg.lr, "weight_decay": cfg.weight_decay, "seed": cfg.seed,
+                     "history_noise": cfg.history_noise,
                      "optimizer": "Adam", "loss": "MSE of normalised delta",
                      "early_stopping": "validation MAE of normalised delta",
                      "threads": torch.get_num_threads()},

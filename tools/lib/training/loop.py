@@ -17,12 +17,27 @@ from tqdm import tqdm
 
 from tools.lib.training.data import Split, Windows
 from tools.lib.training.metrics import as_tensor, normalised_errors
+from controllers.learned_io import COUNT_FEATURES, PREVIOUS
 from tools.lib.training.models import Controller, Normalisation
+
+
+#: History perturbation per axis, in axis units (mm, mm, mm, mm, deg, mm): see TrainConfig.
+HISTORY_NOISE_UNITS = np.array([0.3, 0.3, 0.3, 0.3, 2.0, 0.5])
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Paper Table II defaults; weight decay is its "L2"."""
+    """Paper Table II defaults; weight decay is its "L2".
+
+    ``history_noise``: scale of a random offset added to the whole command history of each
+    training window every epoch (std ``history_noise * HISTORY_NOISE_UNITS``), the target
+    unchanged. Trained on clean windows only (teacher forcing, 0), a model learns to continue
+    the previous commands and, run in closed loop on its own outputs, drifts away (measured:
+    180 counts MAE teacher-forced, ~7e4 in closed loop on the same data); with the offset it
+    must take the absolute command from the pose and the history only for its shape (the
+    direction of motion that selects the hysteresis branch). Validation uses the same
+    perturbation with a fixed seed, so early stopping selects for closed-loop robustness.
+    """
 
     epochs: int = 1500
     patience: int = 10
@@ -30,6 +45,7 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-5
     seed: int = 0
+    history_noise: float = 1.0
 
 
 @dataclass
@@ -56,13 +72,37 @@ class TrainResult:
 
 
 def train_model(kind: str, hidden: int, layers: int, split: Split, cfg: TrainConfig,
-                progress: bool = True) -> tuple[Controller, TrainResult]:
-    """A fresh controller normalised on ``split.train`` and fitted; the best weights."""
+                counts_per_unit: np.ndarray | None = None, progress: bool = True
+                ) -> tuple[Controller, TrainResult]:
+    """A fresh controller normalised on ``split.train`` (as perturbed) and fitted; the best
+    weights. ``counts_per_unit`` scales the history perturbation (needed when it is on)."""
     torch.manual_seed(cfg.seed)
-    norm = Normalisation.fit(split.train.X, split.train.Y)
+    sigma = history_sigma(cfg, counts_per_unit)
+    rng = np.random.default_rng(cfg.seed)
+    train = perturb_history(split.train, sigma, rng)
+    norm = Normalisation.fit(train.X, train.Y)
     model = Controller(kind, hidden, layers, norm)
-    return model, fit(model, split.train, split.val, cfg, progress,
-                      desc=f"{kind} {layers}x{hidden}")
+    val = perturb_history(split.val, sigma, np.random.default_rng(cfg.seed + 1))
+    return model, fit(model, split.train, val, cfg, progress, desc=f"{kind} {layers}x{hidden}",
+                      sigma=sigma)
+
+
+def history_sigma(cfg: TrainConfig, counts_per_unit: np.ndarray | None) -> np.ndarray:
+    if cfg.history_noise == 0.0:
+        return np.zeros(COUNT_FEATURES)
+    if counts_per_unit is None:
+        raise ValueError("history_noise needs the dataset's counts_per_unit")
+    return cfg.history_noise * HISTORY_NOISE_UNITS * np.abs(np.asarray(counts_per_unit, float))
+
+
+def perturb_history(w: Windows, sigma: np.ndarray, rng: np.random.Generator) -> Windows:
+    """The windows with one random offset (std ``sigma`` per axis) added to all their
+    command rows; targets unchanged. A zero sigma returns them as they are."""
+    if not np.any(sigma):
+        return w
+    X = w.X.copy()
+    X[:, :, PREVIOUS] += rng.normal(size=(len(X), 1, COUNT_FEATURES)) * sigma
+    return Windows(X, w.Y, w.targets)
 
 
 def _tensors(norm: Normalisation, w: Windows) -> tuple[torch.Tensor, torch.Tensor]:
@@ -70,10 +110,12 @@ def _tensors(norm: Normalisation, w: Windows) -> tuple[torch.Tensor, torch.Tenso
 
 
 def fit(model: Controller, train: Windows, val: Windows, cfg: TrainConfig,
-        progress: bool = True, desc: str = "") -> TrainResult:
+        progress: bool = True, desc: str = "", sigma: np.ndarray | None = None) -> TrainResult:
     """Train until ``cfg.epochs`` or ``cfg.patience`` epochs without a lower validation MAE,
-    then load the weights of the best epoch."""
-    X, D = _tensors(model.norm, train)
+    then load the weights of the best epoch. With ``sigma``, the training windows' histories
+    are perturbed afresh every epoch (see TrainConfig)."""
+    sigma = np.zeros(COUNT_FEATURES) if sigma is None else sigma
+    rng = np.random.default_rng(cfg.seed + 2)
     Xv, Dv = _tensors(model.norm, val)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -83,6 +125,7 @@ def fit(model: Controller, train: Windows, val: Windows, cfg: TrainConfig,
     bar = tqdm(range(cfg.epochs), desc=desc, unit="epoch", disable=not progress,
                dynamic_ncols=True)
     for epoch in bar:
+        X, D = _tensors(model.norm, perturb_history(train, sigma, rng))
         model.train()
         order = torch.randperm(len(X), generator=gen)
         total = 0.0

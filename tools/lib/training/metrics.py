@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from tools.lib.training.data import Windows
-from tools.lib.training.models import Controller, previous_counts
+from tools.lib.training.models import Controller, nominal_of_target, previous_counts
 
 EVAL_BATCH = 1024
 
@@ -40,6 +40,12 @@ def count_mae(model: Controller, w: Windows) -> np.ndarray:
     """Per-axis mean absolute error in counts."""
     out = predict(model, as_tensor(w.X)).double().numpy()
     return np.abs(out - w.Y).mean(0)
+
+
+def nominal_mae(w: Windows) -> np.ndarray:
+    """Per-axis MAE of the nominal model alone (the open-loop Jacobian controller's counts):
+    what a learned model must improve on."""
+    return np.abs(w.Y - nominal_of_target(w.X)).mean(0)
 
 
 def hold_previous_mae(w: Windows) -> np.ndarray:

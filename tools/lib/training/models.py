@@ -3,9 +3,12 @@
 Why the wrapper conditions inputs and outputs (all constants from the training split, held
 as buffers, so they are part of the exported graph and the ONNX takes raw units):
 
-* output as a delta: commands are large (up to ~7e5 counts) while one 0.2 s step moves a few
-  thousand, so regressing absolute counts would spend the network's precision on
-  reproducing u_{k-1}. The module returns ``u_k = u_{k-1} + delta_std * net(.) + delta_mean``.
+* output as a correction of the nominal model: commands are large (up to ~7e5 counts) while
+  what the nominal model gets wrong is a few thousand, so regressing absolute counts would
+  spend the network's precision on reproducing the kinematics. The module returns
+  ``u_k = m_k + delta_std * net(.) + delta_mean`` with m_k the nominal counts of the desired
+  pose (controllers.learned_io), so the output stays anchored to the pose even when the
+  command history (its own outputs, in closed loop) is off.
 * input per feature: each window row normalised by the training mean/std of that feature,
   plus the row-to-row differences normalised the same way (``diff_mean``/``diff_std``; zero
   in the first row). What sets the next command is mostly a *change* (desired pose vs the
@@ -23,15 +26,20 @@ import numpy as np
 import torch
 from torch import nn
 
-from controllers.learned_io import COUNT_FEATURES, HISTORY, POSE_FEATURES, STEP_FEATURES
+from controllers.learned_io import COUNT_FEATURES, HISTORY, NOMINAL, PREVIOUS, STEP_FEATURES
 
 STD_FLOOR = 1e-6        # a feature constant in the training split is left unscaled (std 1)
 NET_FEATURES = 2 * STEP_FEATURES
 
 
 def previous_counts(X: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
-    """u_{k-1} of each window: the count columns of its last row."""
-    return X[..., -1, POSE_FEATURES:]
+    """u_{k-1} of each window: the command columns of its last row."""
+    return X[..., -1, PREVIOUS]
+
+
+def nominal_of_target(X: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+    """m_k of each window: the nominal counts of the desired pose (the output's anchor)."""
+    return X[..., -1, NOMINAL]
 
 
 @dataclass(frozen=True)
@@ -40,7 +48,7 @@ class Normalisation:
     input_std: np.ndarray
     diff_mean: np.ndarray       # (STEP_FEATURES,) differences of consecutive rows
     diff_std: np.ndarray
-    delta_mean: np.ndarray      # (COUNT_FEATURES,) u_k - u_{k-1}
+    delta_mean: np.ndarray      # (COUNT_FEATURES,) u_k - m_k
     delta_std: np.ndarray
 
     @classmethod
@@ -48,13 +56,13 @@ class Normalisation:
         """Per-feature statistics of training windows X and targets Y."""
         rows = X.reshape(-1, STEP_FEATURES)
         diffs = np.diff(X, axis=1).reshape(-1, STEP_FEATURES)
-        delta = Y - previous_counts(X)
+        delta = Y - nominal_of_target(X)
         return cls(rows.mean(0), _std(rows), diffs.mean(0), _std(diffs),
                    delta.mean(0), _std(delta))
 
     def delta_target(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
         """The normalised delta the network is trained to output (float64)."""
-        return (Y - previous_counts(X) - self.delta_mean) / self.delta_std
+        return (Y - nominal_of_target(X) - self.delta_mean) / self.delta_std
 
     def to_dict(self) -> dict[str, list[float]]:
         return {f.name: [float(v) for v in value]
@@ -115,5 +123,5 @@ class Controller(nn.Module):
         return self.net(torch.cat([rows, diffs], dim=-1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return (previous_counts(x) + self.normalised_delta(x) * self.delta_std
+        return (nominal_of_target(x) + self.normalised_delta(x) * self.delta_std
                 + self.delta_mean)
