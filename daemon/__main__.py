@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import sys
 
 from daemon.api import default_socket_path
@@ -21,6 +22,9 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--sim", action="store_true",
                    help="start the bundled simulator (its own process) and run against it")
     p.add_argument("--api-socket", help="JSON-RPC Unix socket path (overrides api.socket)")
+    p.add_argument("--estop-port", type=int, metavar="PORT",
+                   help="override safety.estop.port (0 = any free port: a tool's private "
+                        "simulation beside a running daemon; status tells the port)")
     p.add_argument("--check-config", metavar="FILE", help="validate FILE and exit")
     return p.parse_args(argv)
 
@@ -56,6 +60,12 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"desectd: {exc}", file=sys.stderr)
         return 1
+    if args.estop_port is not None:
+        if not 0 <= args.estop_port <= 65535:
+            print("desectd: --estop-port must be in 0..65535", file=sys.stderr)
+            return 2
+        estop = dataclasses.replace(config.safety.estop, port=args.estop_port)
+        config = dataclasses.replace(config, safety=dataclasses.replace(config.safety, estop=estop))
     configure_logging(config.log_level)
     try:
         return asyncio.run(_run(config, config_path, args))

@@ -26,7 +26,10 @@ def daemon_client(socket_path: str | None, sim: bool, timeout: float = 60.0
     with tempfile.TemporaryDirectory(prefix="desect-tool-", dir="/tmp") as tmp:
         sock = os.path.join(tmp, "desectd.sock")
         log = open(os.path.join(tmp, "desectd.log"), "wb")
-        proc = subprocess.Popen([sys.executable, "-m", "daemon", "--sim", "--api-socket", sock],
+        # Its own e-stop port: a tool's private simulation must not collide with a daemon
+        # already running on this machine (the tool finds the port in status).
+        proc = subprocess.Popen([sys.executable, "-m", "daemon", "--sim", "--api-socket", sock,
+                                 "--estop-port", "0"],
                                 cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
         try:
             client = wait_for_daemon(sock, timeout, alive=lambda: proc.poll() is None)
