@@ -17,6 +17,7 @@ swap could leave stale.
 from __future__ import annotations
 
 import hashlib
+import math
 import json
 import time
 from pathlib import Path
@@ -222,6 +223,11 @@ def load_model(path: str | Path, ctx: ControlContext) -> OnnxModel:
     return model
 
 
+#: A model may disagree with the command it takes over from by this many periods' worth of
+#: travel at the velocity limit (it is blended in); more means it is wrong here: refused.
+TAKEOVER_STEPS = 2
+
+
 class LearnedController:
     """A learned model as a :class:`~controllers.base.Controller`.
 
@@ -233,7 +239,7 @@ class LearnedController:
     """
 
     def __init__(self, model: OnnxModel, ctx: ControlContext, *, name: str | None = None,
-                 max_step_fraction: float = 1.0) -> None:
+                 max_step_fraction: float = 1.0, blend_s: float = 1.0) -> None:
         if not max_step_fraction > 0:
             raise ValueError(f"max_step_fraction must be > 0, got {max_step_fraction!r}")
         self.name = name or model.path.stem
@@ -247,6 +253,8 @@ class LearnedController:
         self._max_step = max_step_fraction * ctx.max_counts_per_s * self.period_s
         self._pose_dt = [self.period_s * i for i in range(2 - io.HISTORY, 2)]    # -3P .. +P
         self._window = np.zeros(WINDOW_SHAPE)
+        self._bias = np.zeros(io.COUNT_FEATURES)            # bumpless-transfer offset
+        self._fade = math.exp(-self.period_s / blend_s) if blend_s > 0 else 0.0
 
     @property
     def window(self) -> FloatArray:
@@ -289,15 +297,27 @@ class LearnedController:
                          f"[{ctx.min_counts[i]:.0f}, {ctx.max_counts[i]:.0f}]")
 
     def reset(self, inp: ControlInput) -> None:
-        """Warm up on the window of the present state: the first run of a session is slow,
-        and a model that would trip its guards at once is refused (ControllerError) before
-        the runner swaps to it."""
-        self._guard(self.model.run(self._build_window(inp))[0], inp.commanded_counts)
+        """Warm up on the window of the present state (the first run of a session is slow;
+        a model whose output is not finite or leaves the limits is refused here, before the
+        runner swaps to it) and start the bumpless transfer: the difference between the
+        model's answer and the command now executing (what the previous controller, or the
+        nominal model, did differently) is subtracted and fades out with ``blend_s``, so a
+        swap or the start of a motion never jumps."""
+        out = self.model.run(self._build_window(inp))[0].astype(float)
+        self._bias = np.zeros(io.COUNT_FEATURES)
+        self._guard(out, out)                   # finite and within the limits
+        gap = out - inp.commanded_counts
+        i = int(np.argmax(np.abs(gap) / self._max_step))
+        if abs(gap[i]) > TAKEOVER_STEPS * self._max_step[i]:
+            raise self._trip(f"step of {gap[i]:.0f} counts on {KINEMATIC_AXES[i]} from the present "
+                             f"command: more than {TAKEOVER_STEPS} periods at the velocity limit")
+        self._bias = gap
 
     def step(self, inp: ControlInput) -> FloatArray:
         t0 = time.perf_counter()
         try:
-            out = self.model.run(self._build_window(inp))[0]
+            self._bias *= self._fade
+            out = self.model.run(self._build_window(inp))[0] - self._bias
             return self._guard(out, inp.commanded_counts)
         finally:
             self.timer.add(time.perf_counter() - t0)

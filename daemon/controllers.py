@@ -61,6 +61,9 @@ def load_learned(runner: ControllerRunner, ctx: ControlContext, path: Path,
 
 def load_models_dir(runner: ControllerRunner, ctx: ControlContext, folder: Path) -> list[str]:
     """Every ``*.onnx`` in ``folder``; a model that fails validation is logged and skipped."""
+    if not folder.is_dir():
+        log.warning("controller.models_dir_missing", path=str(folder))
+        return []
     loaded = []
     for path in sorted(folder.glob("*.onnx")):
         try:

@@ -69,6 +69,7 @@ def sim_config(workdir: str, **replace: str) -> Path:
                   f'blackbox_seconds = \\1\nblackbox_dir = "{workdir}/blackbox"', text)
     text = text.replace('registration = "registration-sim.toml"',
                         f'registration = "{ROOT}/config/registration-sim.toml"')
+    text = text.replace('models_dir = "../models_onnx"', f'models_dir = "{ROOT}/models_onnx"')
     for pattern, value in replace.items():
         text = re.sub(pattern, value, text)
     path = Path(workdir) / "sim.toml"

@@ -265,11 +265,24 @@ def test_hold_model_continues_exactly_from_the_command(tmp_path: Path) -> None:
 
 def test_step_uses_the_present_inputs(tmp_path: Path) -> None:
     ctl = controller(tmp_path, offset=[500.0, 0, 0, 0, 0, 0])
-    first = at_rest(np.zeros(6))
-    ctl.reset(control_input(first))
     later = at_rest([1000.0, 0, 0, 0, 0, 0])
     np.testing.assert_array_equal(ctl.step(control_input(later, t=10.1)),
                                   [1500.0, 0, 0, 0, 0, 0])
+
+
+def test_a_model_that_disagrees_with_the_present_command_takes_over_without_a_jump(
+        tmp_path: Path) -> None:
+    ctl = controller(tmp_path, offset=[0, 0, 0, 0, 0, 8000.0])          # the model wants +8000
+    history = at_rest(np.zeros(6))
+    ctl.reset(control_input(history))
+    outputs = []
+    for k in range(60):
+        out = ctl.step(control_input(history, t=10.0 + k * PERIOD))
+        outputs.append(out[5] - history[-1][5])
+        history = np.vstack([history[1:], out])
+    assert outputs[0] < 0.1 * 8000                 # no jump at the start
+    assert np.all(np.diff(outputs) >= -1e-6)       # then it goes over smoothly
+    assert history[-1][5] > 0.9 * 8000 * 10        # and follows the model (hold + 8000 per step)
 
 
 def test_guard_non_finite_output(tmp_path: Path) -> None:

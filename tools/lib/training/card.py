@@ -53,13 +53,15 @@ def model_card(meta: dict[str, Any], onnx_name: str, dataset_path: str,
         f"(batch, {len(meta['output_features'])}) float32 counts",
         "- network input per row: the row and its difference to the row before, each "
         "normalised per feature (training split)",
-        "- output u_k = u_{k-1} + delta_std * net(.) + delta_mean; constants in metadata "
-        "`normalisation`",
+        "- window rows: pose, its nominal counts m (the daemon's constant-curvature IK), the "
+        "previous command; output u_k = m_k + delta_std * net(.) + delta_mean; constants in "
+        "metadata `normalisation`",
         "",
         "## Training",
         "",
         f"- {t['optimizer']}, lr {t['lr']:g}, batch {t['batch']}, weight decay "
         f"{t['weight_decay']:g}, up to {t['epochs_max']} epochs, seed {t['seed']}, "
+        f"command-history perturbation x{t.get('history_noise', 0):g} (docs/controllers.md), "
         f"torch threads {t['threads']}",
         f"- loss: {t['loss']}; early stopping: {t['early_stopping']}, patience {t['patience']}",
         f"- ran {v['epochs']} epochs, best (restored) epoch {v['best_epoch']}, "
