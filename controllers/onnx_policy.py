@@ -84,7 +84,7 @@ class OnnxModel:
         return self._session.run(self._outputs, feed)[0]  # type: ignore[no-any-return]
 
 
-def _session_options() -> ort.SessionOptions:
+def session_options() -> ort.SessionOptions:
     """One thread, sequential: the step must not compete with the 250 Hz cycle for cores."""
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
@@ -97,7 +97,7 @@ def _session_options() -> ort.SessionOptions:
 
 def _open_session(path: Path, data: bytes) -> ort.InferenceSession:
     try:
-        return ort.InferenceSession(data, sess_options=_session_options(),
+        return ort.InferenceSession(data, sess_options=session_options(),
                                     providers=["CPUExecutionProvider"])
     except Exception as exc:                     # ORT raises several unrelated pybind types
         raise ModelError(f"{path}: not a usable ONNX model: {exc}") from None
@@ -234,8 +234,8 @@ class LearnedController:
     Window row i (i = 0..4) holds the reference pose at ``t + period - (4 - i)·period``, its
     nominal counts and the command at ``t - (4 - i)·period``, so the last row pairs the
     target pose with the command now executing, as in training (:mod:`controllers.learned_io`).
-    The nominal counts are solved per step (inverse kinematics, each row warm-started at the
-    one before, the first at the present command: one or two iterations each).
+    After a reset every row is solved (inverse kinematics, each row warm-started at the one
+    before); a step shifts the rows and solves only the new target.
     """
 
     def __init__(self, model: OnnxModel, ctx: ControlContext, *, name: str | None = None,
@@ -254,6 +254,7 @@ class LearnedController:
         self._pose_dt = [self.period_s * i for i in range(2 - io.HISTORY, 2)]    # -3P .. +P
         self._window = np.zeros(WINDOW_SHAPE)
         self._bias = np.zeros(io.COUNT_FEATURES)            # bumpless-transfer offset
+        self._primed = False                                # the window's rows are built
         self._fade = math.exp(-self.period_s / blend_s) if blend_s > 0 else 0.0
 
     @property
@@ -261,15 +262,26 @@ class LearnedController:
         """A copy of the window of the last reset or step (raw units)."""
         return self._window.copy()
 
-    def _build_window(self, inp: ControlInput) -> FloatArray:
+    def _build_window(self, inp: ControlInput, fresh: bool = False) -> FloatArray:
+        """The window for this step. After a reset (``fresh``) every row is built from the
+        reference; on a step the pose and nominal rows move up by one (they were the
+        targets of the last steps, as the samples of a recording are) and only the new
+        target row is solved: one inverse kinematics per step instead of five."""
         w = self._window
-        poses = [inp.reference.pose(inp.t + dt) for dt in self._pose_dt]
-        w[:, : io.POSE_FEATURES] = io.pose_features(np.array([p for p, _ in poses]),
-                                                 np.array([R for _, R in poses]))
         ctx = self._ctx
-        w[:, io.NOMINAL] = io.nominal_counts([p for p, _ in poses], [R for _, R in poses],
-                                             ctx.geometry, ctx.counts_per_unit, ctx.joint_limits,
-                                             inp.commanded_counts)
+        if fresh:
+            poses = [inp.reference.pose(inp.t + dt) for dt in self._pose_dt]
+            start = inp.commanded_counts
+        else:
+            w[:-1, : io.NOMINAL.stop] = w[1:, : io.NOMINAL.stop]
+            poses = [inp.reference.pose(inp.t + self.period_s)]
+            start = w[-2, io.NOMINAL]
+        rows = slice(io.HISTORY - len(poses), io.HISTORY)
+        w[rows, : io.POSE_FEATURES] = io.pose_features(np.array([p for p, _ in poses]),
+                                                    np.array([R for _, R in poses]))
+        w[rows, io.NOMINAL] = io.nominal_counts([p for p, _ in poses], [R for _, R in poses],
+                                                ctx.geometry, ctx.counts_per_unit,
+                                                ctx.joint_limits, start)
         w[:, io.PREVIOUS] = inp.history_at(self.period_s, io.HISTORY)
         return w
 
@@ -303,7 +315,8 @@ class LearnedController:
         model's answer and the command now executing (what the previous controller, or the
         nominal model, did differently) is subtracted and fades out with ``blend_s``, so a
         swap or the start of a motion never jumps."""
-        out = self.model.run(self._build_window(inp))[0].astype(float)
+        out = self.model.run(self._build_window(inp, fresh=True))[0].astype(float)
+        self._primed = True
         self._bias = np.zeros(io.COUNT_FEATURES)
         self._guard(out, out)                   # finite and within the limits
         gap = out - inp.commanded_counts
@@ -317,7 +330,8 @@ class LearnedController:
         t0 = time.perf_counter()
         try:
             self._bias *= self._fade
-            out = self.model.run(self._build_window(inp))[0] - self._bias
+            out = self.model.run(self._build_window(inp, fresh=not self._primed))[0] - self._bias
+            self._primed = True
             return self._guard(out, inp.commanded_counts)
         finally:
             self.timer.add(time.perf_counter() - t0)

@@ -336,3 +336,16 @@ def test_describe(tmp_path: Path) -> None:
                               "trained_at": "2025-01-01T00:00:00Z", "code_version": "test"}
     assert facts["timing"]["steps"] == 1
     assert facts["guard_trips"] == 1
+
+
+def test_a_step_shifts_the_target_rows_and_solves_only_the_new_one(tmp_path: Path) -> None:
+    ctl = controller(tmp_path)
+    history = at_rest(np.zeros(6))
+    ref = LineReference()
+    ctl.reset(control_input(history, ref, t=0.5))
+    before = ctl.window
+    ctl.step(control_input(history, ref, t=0.5 + PERIOD))
+    after = ctl.window
+    np.testing.assert_array_equal(after[:-1, : io.NOMINAL.stop], before[1:, : io.NOMINAL.stop])
+    p, R = ref.pose(0.5 + 2 * PERIOD)
+    np.testing.assert_allclose(after[-1, :9], np.concatenate([p, R[:, 0], R[:, 1]]))

@@ -1,8 +1,9 @@
 """Single-sample controller step times, and onnxruntime vs PyTorch eager on one model.
 
 Every controller steps along a moving reference (a 5 mm circle at 10 mm depth) with its
-own output fed back as the next command, as in the daemon; the time is the controller's
-``step`` alone (what the runner's inference deadline sees). The PyTorch comparison exports
+own output fed back as the next command, as in the daemon; ``step_*`` is the controller's
+``step`` (what the runner's inference deadline sees: for a learned model the window with its
+five nominal-IK rows, the network and the guards), ``infer_*`` the network alone. The PyTorch comparison exports
 the paper's GRU (4 x 128) with the training code's exporter and runs both on one thread.
 """
 
@@ -15,15 +16,13 @@ from typing import Any
 
 import numpy as np
 
-from controllers.base import ControlContext, ControlInput, Controller
-from controllers.onnx_policy import LearnedController, load_model
+from controllers.base import ControlContext, ControlInput, Controller, ControllerError
+from controllers.learned_io import nominal_counts
+from controllers.onnx_policy import LearnedController, load_model, session_options
 from controllers.trajectory import builtin
 from daemon.config import load_config
 from daemon.controllers import builtin_controllers
 from tools.lib.toolenv import ROOT
-
-PERIOD_S = 0.02
-
 
 def _percentiles(samples_s: list[float], prefix: str) -> dict[str, float]:
     a = np.asarray(samples_s) * 1e6
@@ -32,21 +31,32 @@ def _percentiles(samples_s: list[float], prefix: str) -> dict[str, float]:
             f"{prefix}_max_us": float(a.max())}
 
 
-def time_controller(controller: Controller, ctx: ControlContext, steps: int) -> list[float]:
-    ref = builtin("circle", np.array([0.0, 10.0, 0.0]), np.eye(3), 0.0, size_mm=5.0,
-                  period_s=steps * PERIOD_S)
-    history = np.zeros((256, 6))
-    times = []
+def time_controller(controller: Controller, ctx: ControlContext, steps: int
+                    ) -> tuple[list[float], int]:
+    """Step times along the circle (one step per controller period), and how many steps
+    the controller's guards refused (the runner would have fallen back: the previous
+    command is then kept, so the run goes on)."""
+    period = controller.period_s
+    start = np.array([0.0, 10.0, 0.0])
+    ref = builtin("circle", start, np.eye(3), 0.0, size_mm=5.0, period_s=steps * period)
+    at_start = nominal_counts([start], [np.eye(3)], ctx.geometry, ctx.counts_per_unit,
+                              ctx.joint_limits)[0]
+    history = np.tile(at_start, (64, 1))
+    times, refused = [], 0
     for k in range(steps + 1):
-        inp = ControlInput(t=k * PERIOD_S, reference=ref, measured_counts=history[-1],
-                           history=history, history_period_s=PERIOD_S)
+        inp = ControlInput(t=k * period, reference=ref, measured_counts=history[-1],
+                           history=history, history_period_s=period)
         if k == 0:
             controller.reset(inp)
+            continue
         t0 = time.perf_counter()
-        out = controller.step(inp)
+        try:
+            out = controller.step(inp)
+        except ControllerError:
+            out, refused = history[-1], refused + 1
         times.append(time.perf_counter() - t0)
         history = np.vstack([history[1:], out])
-    return times[1:]
+    return times, refused
 
 
 def torch_vs_onnxruntime(steps: int) -> dict[str, float]:
@@ -68,9 +78,8 @@ def torch_vs_onnxruntime(steps: int) -> dict[str, float]:
         path = Path(tmp) / "gru.onnx"
         import onnx
         onnx.save_model(_to_onnx(model, torch.tensor(X[:8], dtype=torch.float32)), path)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = opts.inter_op_num_threads = 1
-        session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        session = ort.InferenceSession(str(path), session_options(),    # the daemon's settings
+                                       providers=["CPUExecutionProvider"])
     feed = {INPUT_NAME: X[:1].astype(np.float32)}
     t_torch, t_ort = [], []
     with torch.inference_mode():
@@ -98,7 +107,18 @@ def run_inference_bench(steps: int, models_dir: Path | None = None,
     for path in sorted((models_dir or ROOT / "models_onnx").glob("*.onnx")):
         controllers.append(LearnedController(load_model(path, ctx), ctx))
     for c in controllers:
-        results.update(_percentiles(time_controller(c, ctx, steps), f"step_{c.name}"))
+        times, refused = time_controller(c, ctx, steps)
+        results.update(_percentiles(times, f"step_{c.name}"))
+        results[f"step_{c.name}_refused"] = refused
+        if isinstance(c, LearnedController):          # the network alone, on its last window
+            window = c.window
+            c.model.run(window)
+            times = []
+            for _ in range(steps):
+                t0 = time.perf_counter()
+                c.model.run(window)
+                times.append(time.perf_counter() - t0)
+            results.update(_percentiles(times, f"infer_{c.name}"))
     if with_torch:
         results.update(torch_vs_onnxruntime(steps))
     return results
