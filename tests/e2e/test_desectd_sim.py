@@ -26,7 +26,9 @@ def test_status_has_the_contract_fields(daemon_sim) -> None:
         assert set(axis) >= {"name", "node_id", "cia402_state", "position_counts", "target_counts"}
         assert axis["cia402_state"] == "SWITCH ON DISABLED"
     assert set(s["tracker"]) >= {"valid", "pose", "frame"} and s["tracker"]["frame"] == "task"
-    assert s["controller"] == {"active": None}
+    assert s["controller"]["active"] == "jacobian" and s["controller"]["motion"] is None
+    assert {"jacobian", "jacobian_cl", "mpc", "gru", "gru_hybrid", "lstm", "fnn"} \
+        <= set(s["controller"]["loaded"])                 # the shipped models validated at start
     assert set(s["loop"]) >= {"rate_hz", "cycles", "overruns", "period_p99_us"}
     assert s["loop"]["rate_hz"] == 250.0 and s["loop"]["cycles"] > 0
     assert isinstance(s["faults"], list)
@@ -34,7 +36,7 @@ def test_status_has_the_contract_fields(daemon_sim) -> None:
     assert set(s["sim"]["can_endpoint"]) == {"host", "port", "channel"}
     assert s["telemetry"] == {"recording": None, "live_url": None}
     live = s["safety"]["liveness"]
-    assert set(live) == {"cycle", "tracker"} | {f"can.node{n}" for n in range(1, 8)}
+    assert set(live) == {"cycle", "tracker", "controller"} | {f"can.node{n}" for n in range(1, 8)}
     assert all(src["reaction"] for src in live.values())
     assert all(src["alive"] for name, src in live.items() if name != "tracker")  # may connect
 
