@@ -1,0 +1,57 @@
+"""tools/evaluate end to end: its own `desectd --sim`, the quick rectangle with the Jacobian,
+the contract's JSON, the report beside the paper's numbers, the figures."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tools.lib.evaluation import paper
+
+ROOT = Path(__file__).resolve().parents[2]
+VECTORS = ("mae_pos_mm", "std_pos_mm", "mae_ori_deg", "std_ori_deg")
+
+
+def _evaluate(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, str(ROOT / "tools" / "evaluate"), *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.timeout(320)
+def test_quick_rectangle_with_the_jacobian_on_the_twin(tmp_path: Path) -> None:
+    out, md, figs = tmp_path / "eval.json", tmp_path / "results.md", tmp_path / "figures"
+    done = _evaluate("--sim", "--quick", "--controllers", "jacobian", "--tasks", "rectangle",
+                     "--runs", "1", "--json", str(out), "--report", str(md), "--figures", str(figs))
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    doc = json.loads(out.read_text())
+    assert isinstance(doc["machine"], str) and isinstance(doc["commit"], str)
+    result, = doc["results"]
+    assert result["controller"] == "jacobian" and result["task"] == "rectangle"
+    assert result["runs"] == 1 and result["failures"] == []
+    for metrics in (result, result["truth"]):
+        for key in ("rmse_pos_mm", "rmse_ori_deg"):
+            assert isinstance(metrics[key], float) and math.isfinite(metrics[key])
+        for key in VECTORS:
+            assert len(metrics[key]) == 3 and all(math.isfinite(v) and v >= 0 for v in metrics[key])
+        assert metrics["samples"] > 100                      # ~20 Hz over ~18 s
+    assert 0.0 < result["truth"]["rmse_pos_mm"] < 5.0, result   # the open-loop model error
+    assert result["truth"]["rmse_ori_deg"] < 10.0, result
+    text = md.read_text()
+    jacobian = paper.row("rectangle", "jacobian")
+    assert jacobian is not None and f"{jacobian.rmse_pos_mm:.2f}" in text
+    assert doc["commit"] in text and "--quick" in text
+    assert (figs / "rectangle.png").stat().st_size > 10_000
+    assert "figures/rectangle.png" in text
+
+
+def test_an_unknown_controller_and_peg_transfer_are_refused_clearly(tmp_path: Path) -> None:
+    done = _evaluate("--tasks", "peg_transfer", "--controllers", "jacobian", timeout=60)
+    assert done.returncode == 2 and "not implemented yet (issue 7)" in done.stderr
+    done = _evaluate("--sim", "--quick", "--controllers", "jacobian,nosuch", "--tasks",
+                     "rectangle", "--runs", "1", timeout=120)
+    assert done.returncode == 1 and "nosuch" in done.stderr and "not loaded" in done.stderr
