@@ -33,6 +33,7 @@ tools/estop --key config/estop-sim.key arm
 show reset
 show enable
 show jog '{"axis": "prox_0", "counts": 22528, "wait": true}'
+show move_to '{"pose": {"position": [3, 10, 2], "quaternion": [1, 0, 0, 0]}, "duration_s": 4}'
 summary
 echo
 echo "desectd keeps running; try: desectctl --socket $sock status   (Ctrl-C here stops it)"
