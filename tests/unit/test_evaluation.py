@@ -31,20 +31,25 @@ CONTRACT = {"controller": str, "task": str, "runs": int, "rmse_pos_mm": float,
 def test_the_rectangle_task_rises_15_mm_then_laps_rectangles_up_to_40_by_30() -> None:
     leg, = tasks.build("rectangle", SPEED).legs
     pts = leg.positions
-    assert np.allclose(pts[0], 0) and np.allclose(pts[1], [0, 15, 0])
-    assert np.allclose(pts[1:, 1], 15.0)
-    laps = pts[2:].reshape(3, 6, 3)                 # each lap: in along +X, 4 corners, back
-    for (a, b), lap in zip([(10, 5), (15, 10), (20, 15)], laps):   # 20x10, 30x20, 40x30
-        assert np.allclose(lap[0], [a, 15, 0]) and np.allclose(lap[-1], lap[0])
-        assert np.allclose(np.abs(lap[1:5, 0]), a) and np.allclose(np.abs(lap[1:5, 2]), b)
-    assert np.allclose(leg.rotations, np.eye(3))    # orientation held along +Y
-    lengths = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    assert np.allclose(np.diff(leg.times), lengths / SPEED) and leg.times[0] == tasks.HOLD_S
+    assert np.allclose(pts[0], 0) and np.allclose(pts[-1], [20, 15, 0])
+    rising = pts[:, 1] < 15.0 - 1e-9
+    assert np.allclose(pts[rising][:, [0, 2]], 0)               # straight up along +Y first
+    assert np.all(np.flatnonzero(rising) < np.flatnonzero(~rising)[0])
+    assert np.allclose(pts[~rising][:, 1], 15.0)                 # then in the plane y = 15
+    for a, b in [(10, 5), (15, 10), (20, 15)]:                   # 20x10, 30x20, 40x30: each
+        for corner in ([a, 15, b], [-a, 15, b], [-a, 15, -b], [a, 15, -b]):   # corner passed
+            assert np.min(np.linalg.norm(pts - corner, axis=1)) < SPEED * tasks.POINT_DT_S / 2
+    assert np.max(np.abs(pts[:, 0])) <= 20 + 1e-9 and np.max(np.abs(pts[:, 2])) <= 15 + 1e-9
+    assert np.allclose(leg.rotations, np.eye(3))                 # orientation held along +Y
+    step = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    assert np.median(step) == pytest.approx(SPEED * tasks.POINT_DT_S, rel=0.01)  # evenly spaced
+    assert leg.times[0] == tasks.HOLD_S
+    assert np.allclose(np.diff(leg.times), tasks.POINT_DT_S, rtol=0.01)
 
 
 def test_quick_rectangle_is_the_first_lap_only() -> None:
-    leg, = tasks.build("rectangle", SPEED, quick=True).legs
-    assert len(leg.positions) == 2 + 6 and np.ptp(leg.positions[2:, 0]) == 20.0
+    pts = tasks.build("rectangle", SPEED, quick=True).legs[0].positions
+    assert np.max(np.abs(pts[:, 0])) == pytest.approx(10) and np.max(np.abs(pts[:, 2])) == 5.0
 
 
 def test_lissajous_starts_6_mm_up_and_draws_a_vertical_then_a_horizontal_loop() -> None:
@@ -191,7 +196,7 @@ def test_the_result_entry_has_the_contract_keys_and_leaves_out_failed_runs() -> 
     broken = RunRecord("mpc", task, 1, [_record(leg, [9.0, 0, 0], [0, 0, 0], controller="mpc")],
                        failure="track ended: a stop")
     fell_back = RunRecord("mpc", task, 2, [_record(leg, [9.0, 0, 0], [0, 0, 0])])   # jacobian
-    fell_back.legs[0].fallbacks.append("mpc → jacobian: QP infeasible")
+    fell_back.fallbacks.append("mpc → jacobian: QP infeasible")
     entry = result_entry("mpc", "mpc", [good, broken, fell_back])
     for key, kind in CONTRACT.items():
         assert isinstance(entry[key], kind), key

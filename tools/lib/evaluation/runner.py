@@ -52,17 +52,19 @@ class LegRecord:
     truth_p: FloatArray
     truth_R: FloatArray
     controller: str | None     # the motion's controller at its end (a fallback shows here)
-    fallbacks: list[str] = field(default_factory=list)   # the daemon's reasons, if any
 
 
 @dataclass
 class RunRecord:
+    """One run of a task with a controller: its legs, and how it ended."""
+
     controller: str
     task: Task
     index: int
     legs: list[LegRecord] = field(default_factory=list)
     failure: str | None = None
     duration_s: float = 0.0
+    fallbacks: list[str] = field(default_factory=list)   # the daemon's, during the run
 
     @property
     def problem(self) -> str | None:
@@ -72,7 +74,7 @@ class RunRecord:
             return f"run {self.index + 1}: {self.failure}"
         other = {rec.controller for rec in self.legs} - {self.controller}
         if other:
-            why = "; ".join(dict.fromkeys(f for rec in self.legs for f in rec.fallbacks))
+            why = "; ".join(dict.fromkeys(self.fallbacks))
             return (f"run {self.index + 1}: the daemon fell back to "
                     + ", ".join(sorted(map(str, other))) + (f" ({why})" if why else ""))
         return None
@@ -136,7 +138,7 @@ class Runner:
         """One run of ``task`` with ``controller``; a run that ended in an error (a fault, a
         fallback to hold) is returned with ``failure`` set."""
         record = RunRecord(controller, task, index)
-        started = time.monotonic()
+        started, wall_start = time.monotonic(), time.time()
         try:
             self.client.call("controller.activate", {"name": controller})
             self.move_to(np.asarray(HOME, dtype=float), np.eye(3))
@@ -150,6 +152,9 @@ class Runner:
                                          else "")) from None
             record.failure = self._recover(exc.message)
         record.duration_s = time.monotonic() - started
+        record.fallbacks = [f"{f['from']} → {f['to']}: {f['reason']}"   # wall-clock stamps
+                            for f in self.client.call("status")["controller"].get("fallbacks", [])
+                            if f["time"] >= wall_start]
         return record
 
     def _recover(self, why: str) -> str:
@@ -220,7 +225,6 @@ class Runner:
 
         worker = threading.Thread(target=move, name="evaluate-track", daemon=True)
         t, tracker, truth = [], [], []
-        wall_start = time.time()                    # the daemon stamps fallbacks in wall time
         worker.start()
         due = time.monotonic()
         while worker.is_alive():
@@ -235,8 +239,7 @@ class Runner:
         if "error" in outcome:
             raise outcome["error"]
         self._last_target = (leg.positions[-1], leg.rotations[-1])
-        controller = self.client.call("status")["controller"]
-        motion = controller.get("motion") or {}
+        motion = self.client.call("status")["controller"].get("motion") or {}
         t0 = motion.get("reference_t0")
         if motion.get("label") != "track" or t0 is None:
             raise EvaluationError("the daemon reports no controller.motion.reference_t0 for the "
@@ -244,6 +247,4 @@ class Runner:
         return LegRecord(leg, float(t0), np.array(t),
                          np.array([p for p, _ in tracker]), np.array([R for _, R in tracker]),
                          np.array([p for p, _ in truth]), np.array([R for _, R in truth]),
-                         outcome["reply"].get("controller"),
-                         [f"{f['from']} → {f['to']}: {f['reason']}"
-                          for f in controller.get("fallbacks", []) if f["time"] >= wall_start])
+                         outcome["reply"].get("controller"))

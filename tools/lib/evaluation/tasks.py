@@ -23,11 +23,12 @@ from tools.lib.hysteresisbench import nested_rectangle_waypoints
 
 HOLD_S = 0.5                   # rest at the first pose before the path starts (see above)
 HOME = (0.0, 10.0, 0.0)        # every run starts here, so runs are comparable
-DEFAULT_SPEED_MM_S = 4.0       # mean tip speed: the rectangle's +Y leg then peaks at 75 % of
-                               # the translation axis's 10 mm/s (the daemon refuses > 90 %)
-POINT_DT_S = 0.1               # curves: a point every 0.1 s (the min-jerk dip between
-                               # points is then < 0.06 mm at 4 mm/s)
-RAMP_S = 1.0                   # curves: the speed rises and falls smoothly over this long
+DEFAULT_SPEED_MM_S = 4.0       # mean tip speed: the rectangle's +Y leg then needs 40 % of the
+                               # translation axis's 10 mm/s, 75 % at the peaks of the min-jerk
+                               # moves between points (the daemon refuses > 90 %)
+POINT_DT_S = 0.1               # paths: a point every 0.1 s (the daemon's min-jerk between
+                               # points then strays < 0.06 mm from constant speed at 4 mm/s)
+RAMP_S = 1.0                   # paths: the speed rises and falls smoothly over this long
 
 RECTANGLE_PLANE_Y = 15.0
 RECTANGLE_STEP = 5.0
@@ -88,12 +89,6 @@ def _leg(label: str, times: FloatArray, positions: FloatArray,
                np.asarray(rotations, dtype=float))
 
 
-def corner_times(points: FloatArray, speed: float) -> FloatArray:
-    """Each segment at ``speed`` mm/s on average, at rest at every point (min-jerk)."""
-    lengths = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(lengths)]) / speed
-
-
 def constant_speed(polyline: FloatArray, speed: float, dt: float = POINT_DT_S,
                    ramp_s: float = RAMP_S) -> tuple[FloatArray, FloatArray]:
     """(times, points) every ``dt`` along ``polyline`` at ``speed``, the speed ramped up and
@@ -119,17 +114,17 @@ def constant_speed(polyline: FloatArray, speed: float, dt: float = POINT_DT_S,
 def rectangle(speed: float, quick: bool = False) -> Task:
     """From the straight home pose (0, 0, 0) the tip goes 15 mm along +Y to the plane y = 15 mm,
     then along +X to (a, 15, 0) and once round the rectangle (a, 0) → (a, b) → (−a, b) →
-    (−a, −b) → (a, −b) → (a, 0) in the X–Z plane; then out along +X to the next, larger
-    one.
-    Half sizes (a, b) = (10, 5), (15, 10), (20, 15) mm: 20 × 10, 30 × 20 and 40 × 30 mm (X × Z),
+    (−a, −b) → (a, −b) → (a, 0) in the X–Z plane; then out along +X to the next, larger one. Half sizes (a, b) = (10, 5), (15, 10), (20, 15) mm: 20 × 10, 30 × 20 and 40 × 30 mm (X × Z),
     each lap "enlarged by 5 mm on every side" up to the outermost 40 × 30 mm, the same path as
     the twin's calibration (tools/lib/hysteresisbench.py, docs/twin.md). Orientation held along
-    +Y (identity). Straight segments corner to corner, each a min-jerk move at rest at its
-    ends, at `--speed` mm/s on average. `--quick`: the first (20 × 10) rectangle only."""
+    +Y (identity). Points every 0.1 s at `--speed` mm/s along the path, as the calibration's
+    samples are evenly spaced along it (speed ramped over 1 s at both ends; the corners are
+    taken at speed). `--quick`: the first (20 × 10) rectangle only."""
     outer = (20.0, 10.0) if quick else (40.0, 30.0)
-    points = nested_rectangle_waypoints(RECTANGLE_PLANE_Y, *outer, RECTANGLE_STEP)
+    times, points = constant_speed(
+        nested_rectangle_waypoints(RECTANGLE_PLANE_Y, *outer, RECTANGLE_STEP), speed)
     return Task("rectangle", "Task A: nested rectangle", _doc(rectangle),
-                (_leg("", corner_times(points, speed), points),))
+                (_leg("", times, points),))
 
 
 def lissajous_polyline(loops: int = 2, n_per_loop: int = 2000) -> FloatArray:
