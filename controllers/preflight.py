@@ -31,7 +31,6 @@ class PreflightError(ValueError):
 
 @dataclass(frozen=True)
 class Preflight:
-    end_counts: FloatArray
     samples: int
     peak_speed_fraction: float        # highest axis speed / its limit along the path
 
@@ -74,5 +73,4 @@ def check_reference(ref: Reference, t_start: float, start_counts: FloatArray,
         duration = ref.end_time - t_start
         raise PreflightError(f"velocity limit: the path needs {peak:.0%} of an axis's velocity "
                              f"limit; allow at least {duration * peak / SPEED_MARGIN:.1f} s")
-    assert prev is not None
-    return Preflight(end_counts=prev, samples=n, peak_speed_fraction=peak)
+    return Preflight(samples=n, peak_speed_fraction=peak)

@@ -17,7 +17,8 @@ import numpy as np
 
 from controllers.kinematics import FloatArray, so3_exp, so3_log
 
-__all__ = ["min_jerk", "PoseMove", "Waypoints", "builtin", "BUILTINS", "peak_speed_factor"]
+__all__ = ["min_jerk", "PoseMove", "Waypoints", "CountsPath", "builtin", "BUILTINS",
+           "peak_speed_factor"]
 
 
 def min_jerk(s: float) -> float:
@@ -28,6 +29,33 @@ def min_jerk(s: float) -> float:
 
 #: max of d/ds min_jerk(s): a move of length D over T peaks at this factor times D/T.
 peak_speed_factor = 1.875
+
+
+def checked_path(times: Sequence[float], values: Sequence[Sequence[float]], width: int,
+                 what: str) -> tuple[FloatArray, FloatArray]:
+    """Times (n,) and values (n, width) of a point list, or ValueError naming ``what``."""
+    ts = np.asarray(times, dtype=float)
+    vs = np.asarray(values, dtype=float)
+    if ts.ndim != 1 or len(ts) < 1 or vs.shape != (len(ts), width):
+        raise ValueError(f"{what}: times (n,) and values (n, {width}) with n >= 1")
+    if not (np.all(np.isfinite(ts)) and np.all(np.isfinite(vs))):
+        raise ValueError(f"{what}: non-finite time or value")
+    if ts[0] < 0.0 or np.any(np.diff(ts) <= 0.0):
+        raise ValueError(f"{what}: times must start >= 0 and increase strictly")
+    return ts, vs
+
+
+def segment(times: FloatArray, tau: float, linear: bool = False) -> tuple[int, int, float]:
+    """Where ``tau`` falls in a point list: points (i, j) and the eased fraction between them;
+    clamped to the first/last point outside the list (then i == j, fraction 0)."""
+    if tau <= times[0]:
+        return 0, 0, 0.0
+    if tau >= times[-1]:
+        last = len(times) - 1
+        return last, last, 0.0
+    i = int(np.searchsorted(times, tau, side="right")) - 1
+    frac = (tau - times[i]) / (times[i + 1] - times[i])
+    return i, i + 1, frac if linear else min_jerk(frac)
 
 
 @dataclass(frozen=True)
@@ -67,14 +95,7 @@ class Waypoints:
     def __init__(self, t0: float, times: Sequence[float], positions: Sequence[Sequence[float]],
                  rotations: Sequence[FloatArray] | None = None,
                  interpolation: str = "min_jerk") -> None:
-        ts = np.asarray(times, dtype=float)
-        ps = np.asarray(positions, dtype=float)
-        if ts.ndim != 1 or len(ts) < 1 or ps.shape != (len(ts), 3):
-            raise ValueError("waypoints: times (n,) and positions (n, 3) with n >= 1")
-        if not (np.all(np.isfinite(ts)) and np.all(np.isfinite(ps))):
-            raise ValueError("waypoints: non-finite time or position")
-        if ts[0] < 0.0 or np.any(np.diff(ts) <= 0.0):
-            raise ValueError("waypoints: times must start >= 0 and increase strictly")
+        ts, ps = checked_path(times, positions, 3, "waypoints")
         Rs = [np.eye(3)] * len(ts) if rotations is None else [np.asarray(R, float) for R in rotations]
         if len(Rs) != len(ts):
             raise ValueError("waypoints: one rotation per point")
@@ -88,18 +109,25 @@ class Waypoints:
         return self.t0 + float(self.times[-1])
 
     def pose(self, t: float) -> tuple[FloatArray, FloatArray]:
-        tau = t - self.t0
-        ts = self.times
-        if tau <= ts[0]:
-            return self.positions[0], self.rotations[0]
-        if tau >= ts[-1]:
-            return self.positions[-1], self.rotations[-1]
-        i = int(np.searchsorted(ts, tau, side="right")) - 1
-        frac = (tau - ts[i]) / (ts[i + 1] - ts[i])
-        s = frac if self._linear else min_jerk(frac)
-        p = self.positions[i] + s * (self.positions[i + 1] - self.positions[i])
-        Ra, Rb = self.rotations[i], self.rotations[i + 1]
+        i, j, s = segment(self.times, t - self.t0, self._linear)
+        p = self.positions[i] + s * (self.positions[j] - self.positions[i])
+        Ra, Rb = self.rotations[i], self.rotations[j]
         return p, Ra @ so3_exp(s * so3_log(Ra.T @ Rb))
+
+
+class CountsPath:
+    """A motor-space reference (tools/acquire, homing): counts through waypoints, each
+    reached at rest (minimum-jerk between them); no controller involved."""
+
+    def __init__(self, t0: float, times: Sequence[float], counts: Sequence[Sequence[float]]
+                 ) -> None:
+        self.t0 = t0
+        self._times, self._counts = checked_path(times, counts, 6, "counts path")
+        self.end_time = t0 + float(self._times[-1])
+
+    def counts(self, t: float) -> FloatArray:
+        i, j, s = segment(self._times, t - self.t0)
+        return self._counts[i] + s * (self._counts[j] - self._counts[i])
 
 
 def _circle(n: int, radius: float, period_s: float, y: float) -> tuple[FloatArray, FloatArray]:

@@ -30,7 +30,7 @@ import structlog
 
 from controllers.base import ControlContext, ControlInput, Controller, ControllerError, Reference
 from controllers.kinematics import KINEMATIC_AXES, FloatArray, counts_to_joints, fk, pose_error
-from controllers.trajectory import min_jerk
+from controllers.trajectory import CountsPath
 from daemon.config import ControllersConfig
 from daemon.robot import CommandError, Robot, RobotState
 
@@ -43,33 +43,6 @@ LATE_STEPS_FAIL = 10             # steps in a row over their period = a controll
 #                                  vCPU delays a few; the stream's own deadline in the cycle
 #                                  catches a real hang)
 TrackerPose = Callable[[], "tuple[FloatArray, FloatArray, float] | None"]   # (p, R, age_s)
-
-
-class CountsPath:
-    """A motor-space reference (tools/acquire, auto-reset): counts through waypoints, each
-    reached at rest (minimum-jerk between them); no controller involved."""
-
-    def __init__(self, t0: float, times: FloatArray, counts: FloatArray) -> None:
-        ts, us = np.asarray(times, dtype=float), np.asarray(counts, dtype=float)
-        if ts.ndim != 1 or len(ts) < 1 or us.shape != (len(ts), 6):
-            raise ValueError("counts path: times (n,) and counts (n, 6)")
-        if not (np.all(np.isfinite(ts)) and np.all(np.isfinite(us))):
-            raise ValueError("counts path: non-finite time or counts")
-        if ts[0] < 0.0 or np.any(np.diff(ts) <= 0.0):
-            raise ValueError("counts path: times must start >= 0 and increase strictly")
-        self.t0, self._times, self._counts = t0, ts, us
-        self.end_time = t0 + float(ts[-1])
-
-    def counts(self, t: float) -> FloatArray:
-        tau = t - self.t0
-        ts = self._times
-        if tau <= ts[0]:
-            return self._counts[0]
-        if tau >= ts[-1]:
-            return self._counts[-1]
-        i = int(np.searchsorted(ts, tau, side="right")) - 1
-        s = min_jerk((tau - ts[i]) / (ts[i + 1] - ts[i]))
-        return self._counts[i] + s * (self._counts[i + 1] - self._counts[i])
 
 
 @dataclass

@@ -21,8 +21,9 @@ from controllers.kinematics import (KINEMATIC_AXES, FloatArray, counts_to_joints
                                     matrix_to_quaternion, quaternion_to_matrix)
 from controllers.preflight import PreflightError, check_reference
 from controllers.trajectory import PoseMove, Waypoints, builtin, peak_speed_factor
-from daemon.api import ApiServer, RpcError, app_error, invalid_params, require
-from daemon.control import ControllerRunner, CountsPath, Motion
+from daemon.api import ApiServer, app_error, invalid_params, require
+from controllers.trajectory import CountsPath
+from daemon.control import ControllerRunner, Motion
 from daemon.controllers import load_learned
 from daemon.robot import CommandError, Robot, RobotState
 from safety.workspace import BendingLimit, Dome
@@ -86,14 +87,9 @@ class MotionApi:
         self._tracker_pose = tracker_pose
 
     def register(self, api: ApiServer) -> None:
-        api.register("move_to", self.move_to)
-        api.register("track", self.track)
-        api.register("move_counts", self.move_counts)
-        api.register("stop_motion", self.stop_motion)
-        api.register("controller.list", self.controller_list)
-        api.register("controller.load", self.controller_load)
-        api.register("controller.activate", self.controller_activate)
-        api.register("controller.shadow", self.controller_shadow)
+        for name in ("move_to", "track", "move_counts", "stop_motion", "controller.list",
+                     "controller.load", "controller.activate", "controller.shadow"):
+            api.register(name, getattr(self, name.replace(".", "_")))
 
     # ----------------------------------------------------------------- helpers
     def _require_enabled(self) -> None:
@@ -285,4 +281,4 @@ class MotionApi:
         return {"shadow": name}
 
 
-__all__ = ["MotionApi", "parse_pose", "pose_dict", "RpcError"]
+__all__ = ["MotionApi", "parse_pose", "pose_dict"]

@@ -13,7 +13,8 @@ from controllers.base import ControlContext, ControllerError, HoldReference
 from controllers.jacobian import JacobianController
 from controllers.kinematics import counts_to_joints, fk
 from controllers.trajectory import PoseMove
-from daemon.control import ControllerRunner, CountsPath, Motion
+from controllers.trajectory import CountsPath
+from daemon.control import ControllerRunner, Motion
 from daemon.controllers import builtin_controllers
 from daemon.robot import CommandError, RobotState
 

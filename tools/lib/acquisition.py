@@ -11,7 +11,6 @@ interrupt, so what was recorded is never lost.
 from __future__ import annotations
 
 import math
-import subprocess
 import threading
 import time
 from dataclasses import dataclass, field
@@ -27,19 +26,10 @@ from controllers.kinematics import KINEMATIC_AXES, JointLimits, RobotGeometry
 from daemon.client import ApiClient, ApiError
 from safety.workspace import Dome
 from tools.lib.excitation import Excitation
-from tools.lib.toolenv import ROOT
+from tools.lib.toolenv import code_version
 
 CHUNK_S = 20.0          # motor-space waypoints sent per move_counts call
 FLAGS = ("tracker_valid", "in_dome", "usable")
-
-
-def code_version() -> str:
-    try:
-        out = subprocess.run(["git", "-C", str(ROOT), "describe", "--always", "--dirty"],
-                             capture_output=True, text=True, timeout=5)
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def context_from_status(status: dict[str, Any]) -> tuple[ControlContext, Dome]:

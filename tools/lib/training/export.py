@@ -13,7 +13,6 @@ import io
 import json
 import logging
 import os
-import subprocess
 import warnings
 from datetime import datetime, timezone
 from pathlib import Path
@@ -36,7 +35,7 @@ from controllers.learned_io import (
     check_metadata,
     encode_metadata,
 )
-from tools.lib.toolenv import ROOT
+from tools.lib.toolenv import code_version
 from tools.lib.training.data import AXIS_UNITS, Split
 from tools.lib.training.loop import TrainConfig, TrainResult
 from tools.lib.training.metrics import as_tensor, count_mae, hold_previous_mae, predict
@@ -46,16 +45,6 @@ OPSET = 18
 PROBE_WINDOWS = 64
 RTOL = 1e-6             # float32 rounding of u_{k-1} + delta (counts reach ~7e5)
 ATOL_STEPS = 1e-3       # plus 0.1 % of a typical step (delta_std) per axis
-
-
-def code_version() -> str:
-    """``git describe`` of this checkout, "unknown" outside one."""
-    try:
-        out = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=ROOT,
-                             capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
 
 
 def validation_summary(model: Controller, split: Split, counts_per_unit: list[float],
