@@ -80,6 +80,9 @@ class DriveConfig:
     following_error_window: float = _spec(2.0, lo=0.0, doc="0x6065 in axis units; 0 = off")
     following_error_timeout_ms: int = _spec(50, lo=0, hi=65535, doc="0x6066")
     enable_timeout_s: float = _spec(1.0, lo=0.01, hi=30.0)
+    calibration_file: str = _spec("", doc="the axes' zeros (tools/jog); relative to this file; "
+                                  "empty = $STATE_DIRECTORY or ~/.local/state/desectbot/"
+                                  "calibration.json, with --sim a file for this run only")
 
 
 @dataclass(frozen=True)

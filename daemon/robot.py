@@ -339,6 +339,33 @@ class Robot:
                 axis.pp.request(int(goal))
             return {"axis": name, "from_counts": int(start), "to_counts": int(goal)}
 
+    def zero_here(self, names: list[str]) -> dict[str, int]:
+        """Make the present position of ``names`` their zero (DISABLED only, so nothing can
+        be following a target that moves under it); returns the new raw zero offsets."""
+        with self._lock:
+            self._require_disabled("zero")
+            return {n: self._by_name[n].drive.raw_position() for n in names}
+
+    def apply_zero(self, offsets: dict[str, int]) -> None:
+        """Switch to new zero offsets between two cycles: position, target and the profile
+        shift with them, so the shift is never seen as motion."""
+        with self._lock, self.send_lock:
+            self._require_disabled("zero")
+            for name, offset in offsets.items():
+                axis = self._by_name[name]
+                d = axis.drive
+                delta = offset - d.zero_offset
+                d.zero_offset = offset
+                d.position -= delta
+                axis.last_position -= delta
+                axis.target -= delta
+                axis.profile.hold(float(d.position))
+                axis.limiter.reset(d.position)
+
+    def _require_disabled(self, what: str) -> None:
+        if self.state is not RobotState.DISABLED:
+            raise CommandError(f"{what} needs DISABLED, state is {self.state.value}")
+
     def begin_stream(self, deadline_s: float) -> list[float]:
         """Hand the kinematic axes to the controller runner; returns their present goals.
         An axis still on its way (a jog, the end of the last motion) is taken over where it

@@ -12,6 +12,7 @@ import gc
 import os
 import signal
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -21,7 +22,10 @@ import canopen
 import structlog
 
 from controllers.base import ControlContext
+from daemon import calibration
 from daemon.api import ApiServer, RpcError, app_error, invalid_params, require
+from daemon.calibration import Calibration
+from daemon.calibration_api import CalibrationApi
 from daemon.config import Config
 from daemon.control import ControllerRunner
 from daemon.controllers import FEEDBACK_KINDS, builtin_controllers, load_models_dir
@@ -118,6 +122,8 @@ class Daemon:
         self.runner: ControllerRunner | None = None
         self.blackbox: BlackBox | None = None
         self.last_blackbox: str | None = None
+        self.calibration: Calibration | None = None
+        self._run_dir: tempfile.TemporaryDirectory[str] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._change: asyncio.Future[None] | None = None
         self._stop = asyncio.Event()
@@ -137,6 +143,11 @@ class Daemon:
         self.network.connect(**kwargs)
         drives = [DriveAxis(self.network, a, self.config.drives, self.config.bus,
                             self.config.cycle_period_s) for a in self.config.axes]
+        self.calibration = calibration.load(self._calibration_path(),
+                                            [a.name for a in self.config.axes])
+        for drive in drives:
+            drive.zero_offset = self.calibration.offset(drive.cfg.name)
+        log.info("calibration.loaded", **self.calibration.describe(list(self.calibration.offsets)))
         safety = self.config.safety
         self.blackbox = BlackBox(
             self.config.resolve(safety.blackbox_dir) if safety.blackbox_dir
@@ -189,6 +200,16 @@ class Daemon:
         await self.shutdown()
         return self._exit_code
 
+    def _calibration_path(self) -> Path:
+        """The configured file; with --sim and none configured a file of this run only: a
+        fresh simulator starts at its true zero, like drives after a power cycle."""
+        if self.config.drives.calibration_file:
+            return self.config.resolve(self.config.drives.calibration_file)
+        if self.sim is not None:
+            self._run_dir = tempfile.TemporaryDirectory(prefix="desectd-sim-")
+            return Path(self._run_dir.name) / "calibration.json"
+        return state_directory() / "calibration.json"
+
     def request_stop(self) -> None:
         self._stop.set()
 
@@ -221,6 +242,8 @@ class Daemon:
             self.network.disconnect()
         if self.sim is not None:
             await self.sim.close()
+        if self._run_dir is not None:
+            self._run_dir.cleanup()
         log.info("desectd.stopped")
 
     def _all_disabled(self) -> bool:
@@ -410,6 +433,8 @@ class Daemon:
         api.register("sim.info", self._api_sim_info)
         api.register("loop.reset_stats", self._api_reset_stats)
         api.register("sim.load", self._api_sim_load)
+        assert self.calibration is not None
+        CalibrationApi(self.config, self._robot(), self.calibration).register(api)
         if self.runner is not None:
             safety, ctx = self.config.safety, self.runner.ctx
             MotionApi(self._robot(), self.runner, ctx,

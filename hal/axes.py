@@ -90,7 +90,8 @@ class DriveAxis:
         self.driver = Cia402Driver()
         # Written by the notifier thread; plain attribute stores are atomic under the GIL.
         self.statusword = 0
-        self.position = 0
+        self.position = 0           # counts from the calibrated zero (raw - zero_offset)
+        self.zero_offset = 0        # the drive's raw position at the calibrated zero
         self.tpdo_count = 0
         self.last_heartbeat: float | None = None
         self.nmt_state: int | None = None
@@ -115,7 +116,7 @@ class DriveAxis:
 
     def _tpdo(self, pdo: Any) -> None:
         self.statusword = self._sw_var.raw
-        self.position = self._pos_var.raw
+        self.position = self._pos_var.raw - self.zero_offset
         self.tpdo_count += 1
         if self.on_tpdo is not None:
             self.on_tpdo(self)
@@ -185,8 +186,7 @@ class DriveAxis:
         self._write(0x1029, 1, d.comm_error_behaviour, report, "comm_error_behaviour")
         self._write(0x605A, 0, d.quick_stop_option, report, "quick_stop_option")
         self._write(0x6085, 0, int(d.quick_stop_decel * c), report, "quick_stop_deceleration")
-        self._write(0x607D, 1, a.min_counts, report, "soft_limit_min")
-        self._write(0x607D, 2, a.max_counts, report, "soft_limit_max")
+        self._write_soft_limits(self.zero_offset, report)
         self._write(0x6065, 0, int(d.following_error_window * c), report, "following_error_window")
         self._write(0x6066, 0, d.following_error_timeout_ms, report, "following_error_timeout")
         self._write(0x6081, 0, int(a.max_velocity * c), report, "profile_velocity")
@@ -196,9 +196,22 @@ class DriveAxis:
         self._write(0x60C2, 1, value, report, "interpolation_period")
         self._write(0x60C2, 2, exponent, report, "interpolation_exponent")
         self._select_mode(report)
-        self.position = self._read(0x6064)
+        self.position = self._read(0x6064) - self.zero_offset
         self.statusword = self._read(0x6041)
         return report
+
+    def _write_soft_limits(self, zero_offset: int, report: BringUpReport) -> None:
+        """0x607D in the drive's raw counts: the configured limits are from the calibrated zero."""
+        self._write(0x607D, 1, self.cfg.min_counts + zero_offset, report, "soft_limit_min")
+        self._write(0x607D, 2, self.cfg.max_counts + zero_offset, report, "soft_limit_max")
+
+    def write_soft_limits(self, zero_offset: int) -> None:
+        """Before a new zero takes effect (robot disabled): the drive's own limits move with it."""
+        with self._sdo_lock:
+            self._write_soft_limits(zero_offset, BringUpReport(self.node_id))
+
+    def raw_position(self) -> int:
+        return self.position + self.zero_offset
 
     def _select_mode(self, report: BringUpReport) -> None:
         supported = self._read(0x6502)
@@ -261,7 +274,8 @@ class DriveAxis:
         """RPDO1 for the next SYNC: controlword (U16) + target (I32), the mapping that
         bring-up wrote and read back. Packed directly: this runs 7 times a cycle and on
         the e-stop path, where canopen's per-variable encoding costs ~30 us a frame."""
-        self._network.send_message(self._rpdo1_cob, _RPDO1.pack(controlword, target))
+        self._network.send_message(self._rpdo1_cob,
+                                   _RPDO1.pack(controlword, target + self.zero_offset))
 
     def read_fault_info(self) -> dict[str, int]:
         """0x1001 and 0x603F after a fault; blocking SDO, never from the notifier thread."""
