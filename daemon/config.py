@@ -184,6 +184,20 @@ class ControllersConfig:
 
 
 @dataclass(frozen=True)
+class TelemetryConfig:
+    """Every cycle to MCAP (daemon/telemetry.py), a decimated live Foxglove view (daemon/live.py)."""
+
+    record: bool = _spec(True, doc="one /control/cycle message per cycle")
+    dir: str = _spec("", doc="relative to this file; empty = $STATE_DIRECTORY or "
+                             "~/.local/state/desectbot, then recordings/")
+    keep_files: int = _spec(0, lo=0, hi=100_000, doc="oldest recordings beyond this many are "
+                                                    "deleted at start; 0 = keep all")
+    live: bool = _spec(False, doc="Foxglove WebSocket server on 127.0.0.1")
+    live_port: int = _spec(8765, lo=0, hi=65535, doc="0 = any free port (status tells it)")
+    live_hz: float = _spec(25.0, lo=0.1, hi=250.0, doc="decimated rate of the live view")
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """What ``desectd --sim`` asks of the simulator it starts."""
 
@@ -204,6 +218,7 @@ class Config:
     tracker: TrackerConfig = _spec(factory=TrackerConfig)
     kinematics: KinematicsConfig = _spec(factory=KinematicsConfig)
     controllers: ControllersConfig = _spec(factory=ControllersConfig)
+    telemetry: TelemetryConfig = _spec(factory=TelemetryConfig)
     sim: SimConfig = _spec(factory=SimConfig)
     log_level: Literal["debug", "info", "warning", "error"] = _spec("info")
     source: str = field(default="<memory>", metadata={"internal": True})

@@ -27,6 +27,11 @@ from daemon.api import ApiServer, RpcError, app_error, invalid_params, require
 from daemon.calibration import Calibration
 from daemon.calibration_api import CalibrationApi
 from daemon.config import Config
+from daemon.live import LiveView
+from daemon.telemetry import Recorder
+from daemon.telemetry_schema import MODELS_METADATA
+from daemon.telemetry_sources import (CycleSources, models_metadata, recording_metadata,
+                                      start_telemetry)
 from daemon.control import ControllerRunner
 from daemon.controllers import FEEDBACK_KINDS, builtin_controllers, load_models_dir
 from daemon.motion_api import MotionApi
@@ -123,6 +128,8 @@ class Daemon:
         self.blackbox: BlackBox | None = None
         self.last_blackbox: str | None = None
         self.calibration: Calibration | None = None
+        self.recorder: Recorder | None = None
+        self.live: LiveView | None = None
         self._run_dir: tempfile.TemporaryDirectory[str] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._change: asyncio.Future[None] | None = None
@@ -153,6 +160,7 @@ class Daemon:
             self.config.resolve(safety.blackbox_dir) if safety.blackbox_dir
             else state_directory() / "blackbox", [a.name for a in self.config.axes],
             rows=int(safety.blackbox_seconds * self.config.bus.cycle_hz))
+        await self._start_telemetry()
         t0 = time.monotonic()
         reports = await asyncio.to_thread(bring_up, self.network, drives)
         self.bringup_s = time.monotonic() - t0
@@ -162,7 +170,7 @@ class Daemon:
                            on_healthy_cycle=self._feed_watchdog,
                            produces_sync=self.config.sync_source == "cycle",
                            on_bus_lost=self._bus_lost, on_latch=self._latched,
-                           recorder=self.blackbox.record)
+                           recorder=self._record_cycle)
         self.cycle = make_cycle(self.config, self.network, self.robot)
         self.pendant = make_pendant(self.config, self.robot)
         self.pendant.start()
@@ -175,6 +183,8 @@ class Daemon:
         if not await asyncio.to_thread(self.cycle.wait_cycles, 3, 2.0):
             raise RuntimeError("the control cycle did not start")
         self.runner = await asyncio.to_thread(self._make_runner)
+        if self.recorder is not None and self.runner is not None:
+            self.recorder.write_metadata(MODELS_METADATA, models_metadata(self.runner))
         self._register_api()
         await self.api.start()
         self.notifier.ready(f"{self.robot.state.value}: {len(drives)} drives up, motion disabled")
@@ -199,6 +209,25 @@ class Daemon:
             task.cancel()
         await self.shutdown()
         return self._exit_code
+
+    async def _start_telemetry(self) -> None:
+        assert self.calibration is not None
+        twin = ""
+        if self.sim is not None:
+            twin = (await self.sim.info()).get("twin_params_hash", "")
+        metadata = recording_metadata(self.config, self.calibration.path, twin)
+        sources = CycleSources(lambda: self.runner, lambda: self.tracker)
+        self.recorder, self.live = start_telemetry(self.config, sources, metadata,
+                                                   state_directory() / "recordings")
+        log.info("telemetry.started", recording=self.recorder and str(self.recorder.path),
+                 live_url=self.live and self.live.url)
+
+    def _record_cycle(self, *row: Any) -> None:
+        """Cycle thread: the black box ring and the recorder's queue."""
+        assert self.blackbox is not None
+        self.blackbox.record(*row)
+        if self.recorder is not None:
+            self.recorder.record(*row)
 
     def _calibration_path(self) -> Path:
         """The configured file; with --sim and none configured a file of this run only: a
@@ -237,6 +266,10 @@ class Daemon:
             await asyncio.to_thread(self.tracker.close)
         if self.blackbox is not None:
             self.blackbox.close()
+        if self.recorder is not None:
+            await asyncio.to_thread(self.recorder.close)
+        if self.live is not None:
+            self.live.close()
         await self.api.stop()
         if self.network.bus is not None:
             self.network.disconnect()
@@ -458,7 +491,9 @@ class Daemon:
                      "period_p99_us": round(stats.period_p99_us, 1),
                      "period_max_us": round(stats.period_max_us, 1),
                      "body_p99_us": round(stats.body_p99_us, 1)},
-            "telemetry": {"recording": None, "live_url": None},
+            "telemetry": {"recording": self.recorder and str(self.recorder.path),
+                          "live_url": self.live and self.live.url,
+                          **(self.recorder.status() if self.recorder else {})},
             "safety": {"estop": self._estop_status(),
                        "liveness": self.robot.liveness.status(),
                        "workspace": {"dome_radius_mm": self.config.safety.dome_radius_mm,

@@ -31,9 +31,9 @@ class Tracker:
     def close(self) -> None:
         self.driver.close()
 
-    def tip(self) -> Any:
-        """(latest sample, the tip handle if it is valid else None)."""
-        sample = self.driver.latest
+    def tip(self, sample: Any = None) -> Any:
+        """(latest sample or ``sample``, the tip handle if it is valid else None)."""
+        sample = self.driver.latest if sample is None else sample
         if sample is None or not sample.valid or len(sample.handles) <= self.cfg.handle:
             return sample, None
         handle = sample.handles[self.cfg.handle]
@@ -56,13 +56,21 @@ class Tracker:
         return (np.asarray(p, dtype=float), quaternion_to_matrix(q),
                 time.monotonic() - sample.time_monotonic)
 
+    def latest(self) -> Any:
+        """The driver's latest sample (a reference: telemetry expands it later)."""
+        return self.driver.latest
+
+    def pose_dict(self, sample: Any = None) -> dict[str, Any] | None:
+        """The tip of ``sample`` (default: the latest) as a task-frame pose, None if invalid."""
+        _, handle = self.tip(sample)
+        if handle is None:
+            return None
+        p, q = self.registration.to_task(np.array(handle.position_mm), np.array(handle.quaternion))
+        return {"position": p, "quaternion": q}
+
     def status(self) -> dict[str, Any]:
-        sample, handle = self.tip()
-        pose = None
-        if handle is not None:
-            p, q = self.registration.to_task(np.array(handle.position_mm),
-                                             np.array(handle.quaternion))
-            pose = {"position": p, "quaternion": q}
+        sample = self.driver.latest
+        pose = self.pose_dict(sample)
         reason = None
         if pose is None:
             reason = "no sample yet" if sample is None else (sample.reason or "tip handle not valid")

@@ -67,6 +67,7 @@ def sim_config(workdir: str, **replace: str) -> Path:
                   f'counter_file = "{workdir}/estop-counter"\nkey_file = "{KEY_FILE}"', text)
     text = re.sub(r"(?m)^blackbox_seconds = (.*)$",
                   f'blackbox_seconds = \\1\nblackbox_dir = "{workdir}/blackbox"', text)
+    text = re.sub(r"(?m)^record = true$", f'record = true\ndir = "{workdir}/recordings"', text)
     text = text.replace('registration = "registration-sim.toml"',
                         f'registration = "{ROOT}/config/registration-sim.toml"')
     text = text.replace('models_dir = "../models_onnx"', f'models_dir = "{ROOT}/models_onnx"')

@@ -26,7 +26,7 @@ from controllers.kinematics import KINEMATIC_AXES, JointLimits, RobotGeometry
 from daemon.client import ApiClient, ApiError
 from safety.workspace import Dome
 from tools.lib.excitation import Excitation
-from tools.lib.toolenv import code_version
+from daemon.version import code_version
 
 CHUNK_S = 20.0          # motor-space waypoints sent per move_counts call
 FLAGS = ("tracker_valid", "in_dome", "usable")

@@ -35,7 +35,7 @@ from controllers.learned_io import (
     check_metadata,
     encode_metadata,
 )
-from tools.lib.toolenv import code_version
+from daemon.version import code_version
 from tools.lib.training.data import AXIS_UNITS, Split
 from tools.lib.training.loop import TrainConfig, TrainResult
 from tools.lib.training.metrics import as_tensor, count_mae, hold_previous_mae, predict
