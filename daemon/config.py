@@ -184,6 +184,29 @@ class ControllersConfig:
 
 
 @dataclass(frozen=True)
+class TeleopConfig:
+    """Teleoperation with the haptic master (daemon/teleop.py, controllers/teleop.py)."""
+
+    master: Literal["sigma7", "scripted", "replay", "udp"] = _spec(
+        "sigma7", doc="backend teleop.start uses when the call names none (hal/haptic)")
+    rate_hz: float = _spec(100.0, lo=10.0, hi=1000.0, doc="master read / mapping rate")
+    stale_s: float = _spec(0.05, lo=0.005, hi=1.0, doc="a master sample older than this "
+                           "disengages (the haptic liveness deadline)")
+    scale: float = _spec(0.3, lo=0.2, hi=0.5, doc="0.2, 0.3 or 0.5; changed only while clutched")
+    max_step_mm: float = _spec(0.08, lo=0.001, hi=5.0, doc="desired-pose step clamp per step")
+    max_step_deg: float = _spec(0.6, lo=0.01, hi=30.0)
+    forceps_rate: float = _spec(2.0, lo=0.01, hi=100.0, doc="gripper range per second the "
+                                "forceps catch up at")
+    forceps_axis: str = _spec("forceps", doc="empty = no forceps")
+    forceps_open_counts: int = _spec(90112, doc="forceps counts at a fully open gripper")
+    forceps_closed_counts: int = _spec(0)
+    wall_stiffness_n_per_mm: float = _spec(0.4, lo=0.0, hi=10.0, doc="boundary spring, per mm "
+                                           "of the master beyond the dome")
+    wall_damping_n_s_per_mm: float = _spec(0.005, lo=0.0, hi=1.0)
+    max_force_n: float = _spec(3.0, lo=0.1, hi=20.0, doc="force feedback clamp")
+
+
+@dataclass(frozen=True)
 class TelemetryConfig:
     """Every cycle to MCAP (daemon/telemetry.py), a decimated live Foxglove view (daemon/live.py)."""
 
@@ -219,6 +242,7 @@ class Config:
     kinematics: KinematicsConfig = _spec(factory=KinematicsConfig)
     controllers: ControllersConfig = _spec(factory=ControllersConfig)
     telemetry: TelemetryConfig = _spec(factory=TelemetryConfig)
+    teleop: TeleopConfig = _spec(factory=TeleopConfig)
     sim: SimConfig = _spec(factory=SimConfig)
     log_level: Literal["debug", "info", "warning", "error"] = _spec("info")
     source: str = field(default="<memory>", metadata={"internal": True})

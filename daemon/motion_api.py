@@ -98,7 +98,7 @@ class MotionApi:
         if self.robot.streaming:
             raise app_error(ERR_STATE, "a motion is already running (stop_motion ends it)")
 
-    def _start_pose(self, start_counts: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def start_pose(self, start_counts: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Where a task-space motion starts: the tracker's tip for the feedback controllers
         (when valid), else the nominal model at the present command."""
         active = self.runner.active
@@ -153,7 +153,7 @@ class MotionApi:
         self._require_enabled()
         duration = _duration(params)
         start_counts = np.asarray(self.robot.kinematic_commands()[0], dtype=float)
-        p0, R0 = self._start_pose(start_counts)
+        p0, R0 = self.start_pose(start_counts)
         p1, R1 = parse_pose(require(params, "pose", dict), R0)
         t0 = time.monotonic() + LEAD_S
         return await self._task_motion("move_to", PoseMove(p0, R0, p1, R1, t0, duration), t0,
@@ -165,7 +165,7 @@ class MotionApi:
         optional ``quaternions``), starting from the present tip."""
         self._require_enabled()
         start_counts = np.asarray(self.robot.kinematic_commands()[0], dtype=float)
-        p0, R0 = self._start_pose(start_counts)
+        p0, R0 = self.start_pose(start_counts)
         t0 = time.monotonic() + LEAD_S
         try:
             if "trajectory" in (params or {}):

@@ -315,29 +315,38 @@ class Robot:
         return self._reset_requested
 
     def jog(self, name: str, counts: int) -> dict[str, Any]:
+        """Relative move of one axis (the API's ``jog``)."""
         with self._lock:
-            if self.state is not RobotState.ENABLED:
-                raise CommandError(f"jog needs ENABLED, state is {self.state.value}")
-            axis = self._by_name.get(name)
-            if axis is None:
-                raise KeyError(name)
-            if self._stream is not None and axis in self._kinematic:
-                raise CommandError(f"jog of {name} refused: a task-space motion is running")
-            start = axis.profile.goal
-            goal = start + counts
-            lo, hi = axis.cfg.min_counts, axis.cfg.max_counts
-            if not lo <= goal <= hi:
-                raise CommandError(f"jog of {name} to {goal:.0f} counts leaves the soft limits "
-                                   f"[{lo}, {hi}]")
-            if self._bending is not None and axis in self._kinematic:
-                goals = [a.profile.goal + (counts if a is axis else 0) for a in self._kinematic]
-                _, violation = self._bending.clip(goals)
-                if violation is not None:
-                    raise CommandError(f"jog of {name} refused by the bending limit: {violation}")
-            axis.profile.goal = goal
-            if axis.drive.mode == MODE_PP:
-                axis.pp.request(int(goal))
-            return {"axis": name, "from_counts": int(start), "to_counts": int(goal)}
+            return self._move_axis(name, lambda goal: goal + counts, "jog")
+
+    def move_axis(self, name: str, goal: float) -> dict[str, Any]:
+        """One axis to ``goal`` counts with the same checks as a jog (teleop's forceps)."""
+        with self._lock:
+            return self._move_axis(name, lambda _goal: goal, "move")
+
+    def _move_axis(self, name: str, to: Callable[[float], float], what: str) -> dict[str, Any]:
+        if self.state is not RobotState.ENABLED:
+            raise CommandError(f"{what} needs ENABLED, state is {self.state.value}")
+        axis = self._by_name.get(name)
+        if axis is None:
+            raise KeyError(name)
+        if self._stream is not None and axis in self._kinematic:
+            raise CommandError(f"{what} of {name} refused: a task-space motion is running")
+        start = axis.profile.goal
+        goal = to(start)
+        lo, hi = axis.cfg.min_counts, axis.cfg.max_counts
+        if not lo <= goal <= hi:
+            raise CommandError(f"{what} of {name} to {goal:.0f} counts leaves the soft limits "
+                               f"[{lo}, {hi}]")
+        if self._bending is not None and axis in self._kinematic:
+            goals = [a.profile.goal + (goal - start if a is axis else 0) for a in self._kinematic]
+            _, violation = self._bending.clip(goals)
+            if violation is not None:
+                raise CommandError(f"{what} of {name} refused by the bending limit: {violation}")
+        axis.profile.goal = goal
+        if axis.drive.mode == MODE_PP:
+            axis.pp.request(int(goal))
+        return {"axis": name, "from_counts": int(start), "to_counts": int(goal)}
 
     def zero_here(self, names: list[str]) -> dict[str, int]:
         """Make the present position of ``names`` their zero (DISABLED only, so nothing can

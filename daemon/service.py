@@ -29,6 +29,7 @@ from daemon.calibration_api import CalibrationApi
 from daemon.config import Config
 from daemon.live import LiveView
 from daemon.telemetry import Recorder
+from daemon.teleop_api import TeleopApi
 from daemon.telemetry_schema import MODELS_METADATA
 from daemon.telemetry_sources import (CycleSources, models_metadata, recording_metadata,
                                       start_telemetry)
@@ -129,6 +130,7 @@ class Daemon:
         self.last_blackbox: str | None = None
         self.calibration: Calibration | None = None
         self.recorder: Recorder | None = None
+        self.teleop: TeleopApi | None = None
         self.live: LiveView | None = None
         self._run_dir: tempfile.TemporaryDirectory[str] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -258,6 +260,8 @@ class Daemon:
             await self._wait(lambda: self._all_disabled(), 1.0)
             self.cycle.stop()
             self.network.sync.stop()
+        if self.teleop is not None and self.teleop.session is not None:
+            await asyncio.to_thread(self.teleop.session.stop, "daemon stopping")
         if self.runner is not None:
             self.runner.stop()
         if self.pendant is not None:
@@ -460,6 +464,7 @@ class Daemon:
         api.register("estop", self._api_estop)
         api.register("reset", self._api_reset)
         api.register("jog", self._api_jog)
+        api.register("tracker", self._api_tracker)
         api.register("subscribe", self._api_subscribe, pass_connection=True)
         api.register("sim.fault", self._api_sim_fault)
         api.register("sim.clear", self._api_sim_clear)
@@ -470,11 +475,25 @@ class Daemon:
         CalibrationApi(self.config, self._robot(), self.calibration).register(api)
         if self.runner is not None:
             safety, ctx = self.config.safety, self.runner.ctx
-            MotionApi(self._robot(), self.runner, ctx,
-                      Dome(safety.dome_radius_mm, safety.dome_height_mm),
-                      BendingLimit(ctx.geometry, ctx.counts_per_unit, safety.max_bend_deg),
-                      self._wait, self.config.controllers.move_settle_s, FEEDBACK_KINDS,
-                      self._tracker_pose).register(api)
+            dome = Dome(safety.dome_radius_mm, safety.dome_height_mm)
+            motion = MotionApi(self._robot(), self.runner, ctx, dome,
+                               BendingLimit(ctx.geometry, ctx.counts_per_unit, safety.max_bend_deg),
+                               self._wait, self.config.controllers.move_settle_s, FEEDBACK_KINDS,
+                               self._tracker_pose)
+            motion.register(api)
+            self.teleop = TeleopApi(self.config, self._robot(), self.runner, dome,
+                                    motion.start_pose)
+            self.teleop.register(api)
+
+    def _tracker_status(self) -> dict[str, Any]:
+        if self.tracker is None:
+            return {"valid": False, "pose": None, "frame": "task",
+                    "reason": "no tracker configured"}
+        return self.tracker.status()
+
+    async def _api_tracker(self, params: Any) -> dict[str, Any]:
+        """Just the tracker (status without the rest): for tools that watch the tip fast."""
+        return self._tracker_status()
 
     def _status(self) -> dict[str, Any]:
         assert self.robot is not None and self.cycle is not None
@@ -482,9 +501,9 @@ class Daemon:
         stats = self.cycle.stats()
         status: dict[str, Any] = {
             **snap,
-            "tracker": self.tracker.status() if self.tracker is not None
-            else {"valid": False, "pose": None, "frame": "task", "reason": "no tracker configured"},
+            "tracker": self._tracker_status(),
             "controller": self.runner.status() if self.runner is not None else {"active": None},
+            "teleop": self.teleop.status() if self.teleop is not None else {"running": False},
             "loop": {"rate_hz": stats.rate_hz, "cycles": stats.cycles,
                      "overruns": stats.overruns, "missed_deadlines": stats.missed_deadlines,
                      "period_p50_us": round(stats.period_p50_us, 1),

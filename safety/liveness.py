@@ -36,7 +36,12 @@ class Liveness:
                  last_seen: Callable[[], float | None]) -> None:
         if name in self._sources:
             raise ValueError(f"liveness source {name!r} registered twice")
-        self._sources[name] = Source(name, deadline_s, reaction, last_seen)
+        # Copy on write: the cycle iterates the dict while the API thread adds or removes.
+        self._sources = {**self._sources, name: Source(name, deadline_s, reaction, last_seen)}
+
+    def unregister(self, name: str) -> None:
+        """For sources that exist only while in use (the haptic master during teleop)."""
+        self._sources = {k: v for k, v in self._sources.items() if k != name}
 
     def set_deadline(self, name: str, deadline_s: float) -> None:
         """For sources whose deadline follows the present use (the active controller's rate)."""

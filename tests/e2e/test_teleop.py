@@ -1,0 +1,87 @@
+"""Teleoperation through `desectd --sim`: a scripted master drives the tip via the runner."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from daemon.client import ApiError
+from tests.e2e.conftest import arm
+
+PUSH = [{"op": "hold", "duration_s": 0.3},
+        {"op": "reach", "position": [-20.0, 0.0, 20.0], "duration_s": 2.5},
+        {"op": "hold", "duration_s": 0.5},
+        {"op": "clutch", "pressed": True},
+        {"op": "reach", "position": [0.0, 0.0, 0.0], "duration_s": 1.0}]
+
+
+@pytest.fixture
+def enabled(daemon_sim):
+    arm(daemon_sim)
+    daemon_sim.call("reset")
+    daemon_sim.call("enable")
+    return daemon_sim
+
+
+def _wait(d, predicate, timeout=40.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        status = d.call("status")
+        if predicate(status):
+            return status
+    raise AssertionError(f"condition not met; teleop: {status['teleop']}")
+
+
+def test_the_master_moves_the_tip_scaled_and_clutch_freezes_it(enabled) -> None:
+    d = enabled
+    start = d.call("teleop.start", {"master": "scripted", "options": {"script": PUSH},
+                                    "scale": 0.3})
+    assert start["running"] and start["scale"] == 0.3
+    assert "haptic" in d.call("status")["safety"]["liveness"]
+    p0 = np.array(_wait(d, lambda s: s["teleop"]["desired"] is not None)
+                  ["teleop"]["desired"]["position"])
+    engaged = _wait(d, lambda s: s["teleop"]["engaged"])
+    with pytest.raises(ApiError) as err:                  # not while engaged
+        d.call("teleop.scale", {"scale": 0.5})
+    assert err.value.code == -32001
+    clutched = _wait(d, lambda s: s["teleop"]["steps"] > 0 and not s["teleop"]["engaged"]
+                     and s["teleop"]["engaged_steps"] > 300)
+    moved = np.array(clutched["teleop"]["desired"]["position"]) - p0
+    np.testing.assert_allclose(moved, [0.0, 6.0, 6.0], atol=0.3)    # 0.3 × (20 mm away, up)
+    d.call("teleop.scale", {"scale": 0.5})                # fine while clutched
+    held = _wait(d, lambda s: True)
+    true_tip = np.array(held["sim"]["true_tip_pose"]["position"])
+    assert np.linalg.norm(true_tip - (p0 + moved)) < 3.0  # the robot went there (open loop)
+    stopped = d.call("teleop.stop")
+    assert not stopped["running"] and stopped["ended"] == "teleop.stop"
+    after = d.call("status")
+    assert after["state"] == "ENABLED" and "haptic" not in after["safety"]["liveness"]
+    assert after["controller"]["motion"]["running"] is False
+
+
+def test_an_estop_ends_the_session_and_it_never_resumes(enabled) -> None:
+    d = enabled
+    d.call("teleop.start", {"master": "scripted", "options": {"script": PUSH}})
+    _wait(d, lambda s: s["teleop"]["engaged"])
+    d.call("estop")
+    ended = _wait(d, lambda s: not s["teleop"]["running"])
+    assert "motion ended" in ended["teleop"]["ended"] and ended["teleop"]["force_n"] is not None
+    assert ended["teleop"]["master"]["open"] is False
+
+
+@pytest.mark.parametrize("params, code", [
+    ({"master": "nope"}, -32602),
+    ({"master": "scripted", "options": {"bogus": 1}}, -32602),
+    ({"master": "scripted", "scale": 0.4}, -32602),
+    ({"master": "replay", "options": {"path": "/nonexistent.jsonl"}}, None),
+])
+def test_bad_teleop_requests_change_nothing(enabled, params, code) -> None:
+    before = enabled.call("status")["axes"]
+    with pytest.raises(ApiError) as err:
+        enabled.call("teleop.start", params)
+    assert code is None or err.value.code == code
+    status = enabled.call("status")
+    assert status["teleop"]["running"] is False and not status["controller"]["motion"]
+    assert [a["target_counts"] for a in status["axes"]] == [a["target_counts"] for a in before]
