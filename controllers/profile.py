@@ -36,14 +36,20 @@ def step_towards(position: float, velocity: float, target: float, vmax: float, a
         return (target, 0.0) if snap else (position + velocity * dt, velocity)
     v_want = math.copysign(min(vmax, stopping_speed(abs(error), amax, dt)), error)
     dv = max(-amax * dt, min(amax * dt, v_want - velocity))
+    start, before = position, velocity
     velocity += dv
     position += velocity * dt
     if not snap:
         return position, velocity
     remaining = target - position
     if remaining * error <= 0.0 or abs(remaining) <= 1e-9 * max(1.0, abs(target)):
-        if abs(velocity) <= amax * dt * (1.0 + 1e-9):
-            return target, 0.0
-        # Arrived faster than one braking step (the target moved towards us): no snap to
-        # rest, which would be a deceleration above amax; overshoot and brake back instead.
+        landing = (target - start) / dt          # the speed this step has when it lands
+        if abs(velocity) <= amax * dt * (1.0 + 1e-9) \
+                and abs(landing - before) <= amax * dt * (1.0 + 1e-9):
+            # Land on the target carrying that speed (not zero): a goal reversed right
+            # after arrival then changes the step by at most amax*dt², where zero here and
+            # amax*dt the other way next step would be twice that.
+            return target, landing
+        # Landing would brake harder than amax (the target moved towards us): overshoot a
+        # little and come back instead.
     return position, velocity

@@ -50,10 +50,13 @@ class AxisLimiter:
         if not lo_step - 1e-9 <= step <= hi_step + 1e-9:
             violation = "velocity" if abs(step) > self.max_step else "acceleration"
             step = min(hi_step, max(lo_step, step))
+        # An axis that is already outside (enabled there after an overshoot or a zero) may
+        # hold and come back, never go further out: else it could never be moved again.
+        lo, hi = min(self.lo, self.last), max(self.hi, self.last)
         value = self.last + step
-        if not self.lo <= value <= self.hi:
+        if not lo - 1e-6 <= value <= hi + 1e-6:      # float dust is not a violation
             violation = violation or "soft limit"
-            value = min(self.hi, max(self.lo, value))
+            value = min(hi, max(lo, value))
             step = value - self.last
         self.last, self.last_step = value, step
         if violation is None:

@@ -94,6 +94,20 @@ def test_a_runaway_command_is_clipped_and_latches_fault(rig) -> None:
     assert abs(rig.sim.drives[1].motor.position) < 5000   # it moved a few steps, not 60000
 
 
+def test_jogs_reversed_at_key_repeat_speed_never_trip_a_limit(rig) -> None:
+    """An operator holding an arrow key and switching direction: a new goal every few
+    cycles, often the other way right after arriving (tools/jog). Regression: the profile's
+    snap to rest on arrival made the next reversed step twice the allowed acceleration."""
+    rig.enable()
+    for k in range(120):
+        rig.robot.jog("prox_0", 500 if (k // 2) % 2 == 0 else -500)
+        rig.wait_for(lambda: False, cycles=3 + k % 9)
+    assert rig.wait_for(lambda: not rig.robot.axis_moving("prox_0"), cycles=1000)
+    assert rig.state() is RobotState.ENABLED, rig.robot.snapshot()["faults"]
+    assert "limit" not in rig.fault_codes()
+    assert rig.robot.axes[0].limiter.violations == 0
+
+
 def test_jog_past_the_bending_limit_is_refused_naming_it(rig) -> None:
     rig.enable()
     with pytest.raises(CommandError, match=r"bending limit: segment 1 bending 9\d\.\d° exceeds 90°"):

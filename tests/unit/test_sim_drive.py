@@ -430,7 +430,8 @@ def test_rpdo_target_is_applied_before_the_controlword(bench: Bench) -> None:
     assert not sw & 0x1000                                # sampled before the command
     sw, _ = bench.sync(tpdo)
     assert sw & 0x1000, "set-point not acknowledged in the next TPDO"
-    wait_for(lambda: bench.read(nid, 0x6064) == 5_000, what="PP move to the frame's target")
+    wait_for(lambda: bench.read(nid, 0x6064) == 5_000 and bench.read(nid, 0x6041) & 0x0400,
+             what="PP move to the frame's target, at rest there")
     bench.rpdo(nid, 0x0F, 5_000)                          # lower bit 4 -> ack drops
     bench.sync(tpdo)
     sw, pos = bench.sync(tpdo)
