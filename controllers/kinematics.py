@@ -261,30 +261,26 @@ def quaternion_to_matrix(qwxyz: ArrayLike) -> FloatArray:
 
 
 def matrix_to_quaternion(R: ArrayLike) -> FloatArray:
-    """Unit quaternion [w, x, y, z] of R with w >= 0 (Shepperd: pivot on the largest term)."""
-    R = np.asarray(R, dtype=float)
-    tr = float(np.trace(R))
-    d = np.diag(R)
-    cand = [tr, d[0], d[1], d[2]]
-    k = int(np.argmax(cand))
+    """Unit quaternion [w, x, y, z] of R with w >= 0 (Shepperd: pivot on the largest term).
+    Plain floats inside: it runs for every recorded cycle and every tracker sample."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R, dtype=float).tolist()
+    tr = r00 + r11 + r22
+    k = max(range(4), key=(tr, r00, r11, r22).__getitem__)
     if k == 0:
         s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
-        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s,
-                      (R[1, 0] - R[0, 1]) / s])
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
     elif k == 1:
-        s = 2.0 * math.sqrt(max(1.0 + d[0] - d[1] - d[2], 0.0))
-        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s,
-                      (R[0, 2] + R[2, 0]) / s])
+        s = 2.0 * math.sqrt(max(1.0 + r00 - r11 - r22, 0.0))
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
     elif k == 2:
-        s = 2.0 * math.sqrt(max(1.0 - d[0] + d[1] - d[2], 0.0))
-        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s,
-                      (R[1, 2] + R[2, 1]) / s])
+        s = 2.0 * math.sqrt(max(1.0 - r00 + r11 - r22, 0.0))
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
     else:
-        s = 2.0 * math.sqrt(max(1.0 - d[0] - d[1] + d[2], 0.0))
-        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s,
-                      (R[1, 2] + R[2, 1]) / s, 0.25 * s])
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0.0 else q
+        s = 2.0 * math.sqrt(max(1.0 - r00 - r11 + r22, 0.0))
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    sign = -1.0 if q[0] < 0.0 else 1.0
+    return np.array([sign * v / n for v in q])
 
 
 # --------------------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ from controllers.kinematics import RobotGeometry, backbone, counts_to_joints
 from daemon.telemetry_schema import CYCLE_SCHEMA, CYCLE_TOPIC
 
 FRAME = "task"
+BACKBONE_POINTS = 8          # per segment: enough for a smooth arc on screen, cheap at 25 Hz
 HOST = "127.0.0.1"
 
 
@@ -60,7 +61,7 @@ class LiveView:
                 channel.log(PoseInFrame(frame_id=FRAME, pose=_pose(msg[key])))
         counts = [msg["position"][i] for i in self._kin]
         points = backbone(counts_to_joints(np.asarray(counts, float), self._geometry, self._cpu),
-                          self._geometry)
+                          self._geometry, n=BACKBONE_POINTS)
         line = LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=1.5,
                              color=Color(r=0.2, g=0.6, b=1.0, a=1.0),
                              points=[Point3(x=float(x), y=float(y), z=float(z))

@@ -37,6 +37,8 @@ class CycleSources:
                  tracker: Callable[[], Tracker | None]) -> None:
         self._runner = runner
         self._tracker = tracker
+        self._last_rotation: Any = None          # expand() runs in the recorder thread only
+        self._last_quaternion: list[float] = []
 
     def extras(self) -> tuple[Any, Any, Any]:
         runner, tracker = self._runner(), self._tracker()
@@ -50,8 +52,10 @@ class CycleSources:
         commanded = None
         if running and motion.reference is not None:
             p, R = motion.reference.pose(t)
-            commanded = {"position": [float(v) for v in p],
-                         "quaternion": matrix_to_quaternion(R).tolist()}
+            if R is not self._last_rotation:      # teleop and holds give the same object
+                self._last_rotation = R
+                self._last_quaternion = matrix_to_quaternion(R).tolist()
+            commanded = {"position": [float(v) for v in p], "quaternion": self._last_quaternion}
         tracker = self._tracker()
         measured = None if tracker is None or sample is None else tracker.pose_dict(sample)
         return {"controller": active, "motion": motion.label if running else None,

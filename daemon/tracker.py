@@ -24,6 +24,7 @@ class Tracker:
         self.cfg = cfg
         self.registration = registration
         self.driver = AuroraDriver(port, cfg.baud, rate_hz=cfg.rate_hz)
+        self._pose_cache: tuple[Any, dict[str, Any] | None] | None = None
 
     def start(self) -> None:
         self.driver.start()
@@ -61,12 +62,20 @@ class Tracker:
         return self.driver.latest
 
     def pose_dict(self, sample: Any = None) -> dict[str, Any] | None:
-        """The tip of ``sample`` (default: the latest) as a task-frame pose, None if invalid."""
-        _, handle = self.tip(sample)
-        if handle is None:
-            return None
-        p, q = self.registration.to_task(np.array(handle.position_mm), np.array(handle.quaternion))
-        return {"position": p, "quaternion": q}
+        """The tip of ``sample`` (default: the latest) as a task-frame pose, None if invalid.
+        Kept for the last sample: at 40 Hz it is asked for by every recorded cycle (250 Hz),
+        by status and by the redundancy check."""
+        sample, handle = self.tip(sample)
+        cached = self._pose_cache
+        if cached is not None and cached[0] is sample:
+            return cached[1]
+        pose = None
+        if handle is not None:
+            p, q = self.registration.to_task(np.array(handle.position_mm),
+                                             np.array(handle.quaternion))
+            pose = {"position": p, "quaternion": q}
+        self._pose_cache = (sample, pose)
+        return pose
 
     def status(self) -> dict[str, Any]:
         sample = self.driver.latest
