@@ -49,9 +49,23 @@ def test_quick_rectangle_with_the_jacobian_on_the_twin(tmp_path: Path) -> None:
     assert "figures/rectangle.png" in text
 
 
-def test_an_unknown_controller_and_peg_transfer_are_refused_clearly(tmp_path: Path) -> None:
-    done = _evaluate("--tasks", "peg_transfer", "--controllers", "jacobian", timeout=60)
-    assert done.returncode == 2 and "not implemented yet (issue 7)" in done.stderr
+def test_an_unknown_controller_is_refused_clearly(tmp_path: Path) -> None:
     done = _evaluate("--sim", "--quick", "--controllers", "jacobian,nosuch", "--tasks",
                      "rectangle", "--runs", "1", timeout=120)
     assert done.returncode == 1 and "nosuch" in done.stderr and "not loaded" in done.stderr
+
+
+@pytest.mark.timeout(320)
+def test_quick_peg_transfer_teleoperated_with_the_gru(tmp_path: Path) -> None:
+    out, md = tmp_path / "peg.json", tmp_path / "results.md"
+    done = _evaluate("--sim", "--quick", "--controllers", "gru", "--tasks", "peg_transfer",
+                     "--json", str(out), "--report", str(md))
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    result, = json.loads(out.read_text())["results"]
+    assert result["task"] == "peg_transfer" and result["controller"] == "gru"
+    assert result["attempts"] == 4 and result["failures"] == [], result["failures"]
+    assert result["success"] >= 3, result["transfers"]
+    assert 0.5 < result["mean_transfer_s"] < 25.0
+    assert result["rmse_pos_mm"] <= 1.5                       # inside the tolerance when held
+    text = md.read_text()
+    assert "## Peg transfer" in text and "11.8" in text and "120/120" in text

@@ -108,8 +108,8 @@ def test_quick_task_b_is_p1_with_4_orientations() -> None:
     assert [leg.label for leg in legs] == ["P1"] and len(legs[0].times) == 1 + 2 * 3
 
 
-def test_peg_transfer_is_named_as_not_there_yet() -> None:
-    with pytest.raises(ValueError, match=r"not implemented yet \(issue 7\)"):
+def test_peg_transfer_is_not_a_path_task_and_unknown_tasks_are_named() -> None:
+    with pytest.raises(ValueError, match="teleoperated, not a path"):
         tasks.build("peg_transfer")
     with pytest.raises(ValueError, match="unknown task"):
         tasks.build("circle")

@@ -150,14 +150,14 @@ class Runner:
                 raise EvaluationError(f"{task.name} with {controller}: {exc.message}"
                                       + (" (try a lower --speed)" if "velocity" in exc.message
                                          else "")) from None
-            record.failure = self._recover(exc.message)
+            record.failure = self.recover_after(exc.message)
         record.duration_s = time.monotonic() - started
         record.fallbacks = [f"{f['from']} → {f['to']}: {f['reason']}"   # wall-clock stamps
                             for f in self.client.call("status")["controller"].get("fallbacks", [])
                             if f["time"] >= wall_start]
         return record
 
-    def _recover(self, why: str) -> str:
+    def recover_after(self, why: str) -> str:
         """Back to ENABLED if the robot left it; ``why`` with the faults that made it leave."""
         if self.client.call("status")["state"] == "ENABLED":
             return why

@@ -42,7 +42,7 @@ CONE_STEPS = 12
 ORIENTATION_STEP_S = 1.0       # each 30° step of the tool axis (a ~15° turn of the tip)
 ORIENTATION_DWELL_S = 1.0      # then held
 
-NOT_IMPLEMENTED = {"peg_transfer": "not implemented yet (issue 7)"}
+PEG_TRANSFER = "peg_transfer"  # teleoperated, not a path: tools/lib/evaluation/peg.py
 
 
 @dataclass(frozen=True)
@@ -201,11 +201,11 @@ BUILDERS: dict[str, Callable[[float, bool], Task]] = {
 
 
 def build(name: str, speed: float = DEFAULT_SPEED_MM_S, quick: bool = False) -> Task:
-    """The task ``name``; ValueError for one that is planned but not there yet, or unknown."""
-    if name in NOT_IMPLEMENTED:
-        raise ValueError(f"{name}: {NOT_IMPLEMENTED[name]}")
+    """The path task ``name``; ValueError for the peg transfer (not a path) or an unknown one."""
+    if name == PEG_TRANSFER:
+        raise ValueError(f"{name} is teleoperated, not a path (tools/lib/evaluation/peg.py)")
     if name not in BUILDERS:
-        known = ", ".join([*BUILDERS, *NOT_IMPLEMENTED])
+        known = ", ".join([*BUILDERS, PEG_TRANSFER])
         raise ValueError(f"unknown task {name!r} (tasks: {known})")
     if not (math.isfinite(speed) and speed > 0.0):
         raise ValueError("the speed must be > 0 mm/s")
