@@ -35,6 +35,7 @@ from controllers.kinematics import quaternion_to_matrix
 __all__ = [
     "DEFAULT_MAX_FORCE_N", "DEFAULT_MAX_GRIPPER_FORCE_N", "IDENTITY_QUATERNION",
     "HapticUnavailable", "HapticSample", "ForceRecord", "ForceLog", "HapticMaster",
+    "SimulatedMaster",
     "Clock", "unit_quaternion", "slerp",
 ]
 
@@ -305,3 +306,21 @@ class HapticMaster(ABC):
 
     @abstractmethod
     def _close(self) -> None: ...
+
+
+class SimulatedMaster(HapticMaster):
+    """A master with no device behind it (scripted, replay): the forces it is sent are kept
+    in :attr:`forces` so tests and evaluations can check what the operator would feel."""
+
+    def __init__(self, *, name: str, max_force_n: float = DEFAULT_MAX_FORCE_N,
+                 max_gripper_force_n: float = DEFAULT_MAX_GRIPPER_FORCE_N,
+                 force_log_size: int = 100_000, clock: Clock = time.monotonic) -> None:
+        super().__init__(name=name, max_force_n=max_force_n,
+                         max_gripper_force_n=max_gripper_force_n, clock=clock)
+        self.forces = ForceLog(force_log_size)
+
+    def _apply_force(self, force_n: FloatArray, gripper_force_n: float) -> None:
+        self.forces.append(self.clock(), force_n, gripper_force_n)
+
+    def _close(self) -> None:
+        pass

@@ -45,8 +45,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hal.haptic.base import (
-    DEFAULT_MAX_FORCE_N, DEFAULT_MAX_GRIPPER_FORCE_N, Clock, FloatArray, ForceLog, HapticMaster,
-    HapticSample, unit_quaternion,
+    DEFAULT_MAX_FORCE_N, DEFAULT_MAX_GRIPPER_FORCE_N, Clock, FloatArray, HapticMaster,
+    HapticSample, SimulatedMaster, unit_quaternion,
 )
 
 __all__ = ["FORMAT", "VERSION", "Recording", "load_recording", "HapticRecorder",
@@ -330,7 +330,7 @@ class RecordingMaster(HapticMaster):
         return st
 
 
-class ReplayMaster(HapticMaster):
+class ReplayMaster(SimulatedMaster):
     """Replays a recording in real time: ``read()`` returns the row current at
     ``(clock() - open time) * speed`` (stamped with now). ``loop`` repeats it; otherwise,
     after the end every read is invalid with ``reason="ended"``. Forces go to :attr:`forces`.
@@ -343,13 +343,13 @@ class ReplayMaster(HapticMaster):
                  max_gripper_force_n: float = DEFAULT_MAX_GRIPPER_FORCE_N,
                  force_log_size: int = 100_000, clock: Clock = time.monotonic) -> None:
         super().__init__(name=name, max_force_n=max_force_n,
-                         max_gripper_force_n=max_gripper_force_n, clock=clock)
+                         max_gripper_force_n=max_gripper_force_n,
+                         force_log_size=force_log_size, clock=clock)
         self.path = Path(path)
         if not (math.isfinite(float(speed)) and float(speed) > 0.0):
             raise ValueError(f"speed must be finite and > 0, not {speed!r}")
         self.speed = float(speed)
         self.loop = bool(loop)
-        self.forces = ForceLog(force_log_size)
         self.recording: Recording | None = None
         self._t_open = 0.0
         self._period = 0.0
@@ -376,12 +376,6 @@ class ReplayMaster(HapticMaster):
             return HapticSample.invalid(now, "ended")
         i = max(0, bisect.bisect_right(rec.t, tr) - 1)
         return rec.sample(i, now)
-
-    def _apply_force(self, force_n: FloatArray, gripper_force_n: float) -> None:
-        self.forces.append(self.clock(), force_n, gripper_force_n)
-
-    def _close(self) -> None:
-        pass
 
     def status(self) -> dict[str, Any]:
         st = super().status()

@@ -36,8 +36,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from hal.haptic.base import (
-    DEFAULT_MAX_FORCE_N, DEFAULT_MAX_GRIPPER_FORCE_N, Clock, FloatArray, ForceLog, HapticMaster,
-    HapticSample, slerp, unit_quaternion,
+    DEFAULT_MAX_FORCE_N, DEFAULT_MAX_GRIPPER_FORCE_N, Clock, FloatArray, HapticSample,
+    SimulatedMaster, slerp, unit_quaternion,
 )
 
 __all__ = [
@@ -228,7 +228,7 @@ def _between(a: _State, after: _State, seg: Segment, s: float) -> _State:
     return a
 
 
-class ScriptedMaster(HapticMaster):
+class ScriptedMaster(SimulatedMaster):
     """Simulated master driven by a script, an optional live ``operator`` and optional tremor.
 
     ``clock`` (default ``time.monotonic``) is injectable: tests step a fake clock instead of
@@ -248,7 +248,8 @@ class ScriptedMaster(HapticMaster):
                  max_gripper_force_n: float = DEFAULT_MAX_GRIPPER_FORCE_N,
                  force_log_size: int = 100_000, clock: Clock = time.monotonic) -> None:
         super().__init__(name=name, max_force_n=max_force_n,
-                         max_gripper_force_n=max_gripper_force_n, clock=clock)
+                         max_gripper_force_n=max_gripper_force_n,
+                         force_log_size=force_log_size, clock=clock)
         start = _State(np.asarray(start_position, dtype=float).reshape(3),
                        unit_quaternion(start_rotation), float(start_gripper), int(buttons),
                        bool(operator_present), bool(clutch))
@@ -256,7 +257,6 @@ class ScriptedMaster(HapticMaster):
             raise ValueError("start_position must be finite and start_gripper in [0, 1]")
         self.script = parse_script(script)
         self.operator = operator
-        self.forces = ForceLog(force_log_size)
         self._start = start
         self._spans: list[_Span] = []
         t, state = 0.0, start
@@ -352,12 +352,6 @@ class ScriptedMaster(HapticMaster):
         return HapticSample(s.t, position, rotation, gripper,
                             s.buttons if cmd.buttons is None else int(cmd.buttons), present,
                             s.clutch if cmd.clutch is None else bool(cmd.clutch), True)
-
-    def _apply_force(self, force_n: FloatArray, gripper_force_n: float) -> None:
-        self.forces.append(self.clock(), force_n, gripper_force_n)
-
-    def _close(self) -> None:
-        pass
 
     def status(self) -> dict[str, Any]:
         st = super().status()

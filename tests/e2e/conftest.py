@@ -101,6 +101,15 @@ def daemon_sim(workdir: str) -> Iterator[DaemonProc]:
         assert rc == 0, d.log.read_text()[-3000:]
 
 
+@pytest.fixture
+def enabled(daemon_sim: DaemonProc) -> DaemonProc:
+    """A `desectd --sim` released, reset and enabled, as an operator leaves it."""
+    arm(daemon_sim)
+    daemon_sim.call("reset")
+    daemon_sim.call("enable")
+    return daemon_sim
+
+
 def log_events(log: Path) -> list[dict]:
     events = []
     for line in log.read_text().splitlines():

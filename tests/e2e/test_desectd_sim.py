@@ -34,7 +34,8 @@ def test_status_has_the_contract_fields(daemon_sim) -> None:
     assert isinstance(s["faults"], list)
     assert set(s["sim"]) >= {"can_endpoint", "tracker_port", "true_tip_pose"}
     assert set(s["sim"]["can_endpoint"]) == {"host", "port", "channel"}
-    assert s["telemetry"] == {"recording": None, "live_url": None}
+    assert s["telemetry"]["recording"].endswith(".mcap")          # sim: recording by default
+    assert s["telemetry"]["live_url"].startswith("ws://127.0.0.1:")
     live = s["safety"]["liveness"]
     assert set(live) == {"cycle", "tracker", "controller"} | {f"can.node{n}" for n in range(1, 8)}
     assert all(src["reaction"] for src in live.values())

@@ -5,17 +5,8 @@ from __future__ import annotations
 import pytest
 
 from daemon.client import ApiError
-from tests.e2e.conftest import arm
 
 HOME_Q = [1.0, 0.0, 0.0, 0.0]
-
-
-@pytest.fixture
-def enabled(daemon_sim):
-    arm(daemon_sim)
-    daemon_sim.call("reset")
-    daemon_sim.call("enable")
-    return daemon_sim
 
 
 def _goals(d) -> list[int]:

@@ -8,21 +8,12 @@ import numpy as np
 import pytest
 
 from daemon.client import ApiError
-from tests.e2e.conftest import arm
 
 PUSH = [{"op": "hold", "duration_s": 0.3},
         {"op": "reach", "position": [-20.0, 0.0, 20.0], "duration_s": 2.5},
         {"op": "hold", "duration_s": 0.5},
         {"op": "clutch", "pressed": True},
         {"op": "reach", "position": [0.0, 0.0, 0.0], "duration_s": 1.0}]
-
-
-@pytest.fixture
-def enabled(daemon_sim):
-    arm(daemon_sim)
-    daemon_sim.call("reset")
-    daemon_sim.call("enable")
-    return daemon_sim
 
 
 def _wait(d, predicate, timeout=40.0):
