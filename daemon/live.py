@@ -42,6 +42,7 @@ class LiveView:
         self._geometry = geometry
         self._cpu = list(counts_per_unit)
         self._kin = list(kinematic_index)       # where the 6 kinematic axes sit in ``position``
+        self._last_counts: list[int] | None = None
         ctx = self._context = foxglove.Context()    # kept: channels die with their context
         self._server = foxglove.start_server(name="desectd", host=HOST, port=port, context=ctx)
         self.url = f"ws://{HOST}:{self._server.port}"
@@ -60,6 +61,9 @@ class LiveView:
             if msg.get(key) is not None:
                 channel.log(PoseInFrame(frame_id=FRAME, pose=_pose(msg[key])))
         counts = [msg["position"][i] for i in self._kin]
+        if counts == self._last_counts:             # the robot is still: the shape too
+            return
+        self._last_counts = counts
         points = backbone(counts_to_joints(np.asarray(counts, float), self._geometry, self._cpu),
                           self._geometry, n=BACKBONE_POINTS)
         line = LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=1.5,

@@ -19,7 +19,8 @@ MCAP log time the cycle's wall clock in ns:
 ``target``         targets sent this cycle, counts
 ``statusword``     CiA 402 statuswords
 ``controlword``    controlwords sent
-``commanded``      the controller's desired tip pose ``{position, quaternion}`` or null
+``commanded``      the running motion's desired tip pose ``{position, quaternion}`` (sampled at
+                   the runner's 50 Hz) or null
 ``measured``       the latest valid tracker pose (task frame) or null
 ``tracker_frame``  the Aurora frame number of ``measured`` (null when none)
 ``tracker_age``    seconds since that tracker sample (null when none)

@@ -2,8 +2,9 @@
 
 ``extras`` runs in the cycle: three attribute reads (the active controller's name, the
 runner's motion, the tracker's latest sample), no computing. ``expand`` runs in the recorder
-thread and turns them into the message fields: the motion's desired pose at the cycle's
-time, the tracker sample through the registration.
+thread and turns them into the message fields: the motion's desired pose (sampled every
+``COMMANDED_PERIOD_S``, the controllers' rate: per cycle it cost more than the rest of the
+message), the tracker sample through the registration.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ from daemon.version import code_version
 
 log = structlog.get_logger(__name__)
 
+COMMANDED_PERIOD_S = 0.02    # the desired pose is sampled at the runner's 50 Hz, not per cycle
+
 
 def file_sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""
@@ -37,8 +40,9 @@ class CycleSources:
                  tracker: Callable[[], Tracker | None]) -> None:
         self._runner = runner
         self._tracker = tracker
-        self._last_rotation: Any = None          # expand() runs in the recorder thread only
-        self._last_quaternion: list[float] = []
+        self._commanded_motion: Any = None       # expand() runs in the recorder thread only
+        self._commanded_t = 0.0
+        self._commanded: dict[str, Any] | None = None
 
     def extras(self) -> tuple[Any, Any, Any]:
         runner, tracker = self._runner(), self._tracker()
@@ -51,11 +55,12 @@ class CycleSources:
         running = motion is not None and not motion.done.is_set()
         commanded = None
         if running and motion.reference is not None:
-            p, R = motion.reference.pose(t)
-            if R is not self._last_rotation:      # teleop and holds give the same object
-                self._last_rotation = R
-                self._last_quaternion = matrix_to_quaternion(R).tolist()
-            commanded = {"position": [float(v) for v in p], "quaternion": self._last_quaternion}
+            if motion is not self._commanded_motion or t - self._commanded_t >= COMMANDED_PERIOD_S:
+                p, R = motion.reference.pose(t)
+                self._commanded = {"position": [float(v) for v in p],
+                                   "quaternion": matrix_to_quaternion(R).tolist()}
+                self._commanded_motion, self._commanded_t = motion, t
+            commanded = self._commanded
         tracker = self._tracker()
         measured = None if tracker is None or sample is None else tracker.pose_dict(sample)
         return {"controller": active, "motion": motion.label if running else None,

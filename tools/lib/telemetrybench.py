@@ -55,6 +55,9 @@ def record_call_cost(calls: int = 20_000) -> dict[str, float]:
 def run_telemetry_bench(key: bytes | None, seconds: float) -> dict[str, Any]:
     with daemon_client(None, True) as client:
         ready_robot(client, key)
+        client.call("move_to", {"pose": {"position": [0.0, 10.0, 0.0],
+                                         "quaternion": [1.0, 0.0, 0.0, 0.0]},
+                                "duration_s": 3.0}, timeout=30.0)   # circles around (0, 10, 0)
         before = client.call("status")
         path = before["telemetry"]["recording"]
         if path is None:
