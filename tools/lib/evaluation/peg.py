@@ -308,7 +308,11 @@ def report_lines(entries: list[dict[str, Any]]) -> list[str]:
                      f"{e['std_transfer_s']} | {e['success']}/{e['attempts']} | {rate} |")
     lines += [f"| {a} | {b} | {c} | {d} | {r} |" for a, b, c, d, r in PAPER]
     lines += ["", "Placement error at the start of each successful hold (tracker): "
-              + "; ".join(f"{e['controller']} RMSE {e['rmse_pos_mm']} mm" for e in entries), ""]
+              + "; ".join(f"{e['controller']} RMSE {e['rmse_pos_mm']} mm" for e in entries), "",
+              "The times are not the paper's kind of number: the scripted surgeon only moves the "
+              "tip from peg to peg (no grasp, lift or release, no hesitation), so they measure "
+              "the teleoperation pipeline and the controller's accuracy, not a person's skill. "
+              "The success rate and the placement error compare directly.", ""]
     failures = [f"{e['controller']}: {f}" for e in entries for f in e["failures"]]
     if failures:
         lines += ["Trials not completed:", ""] + [f"* {f}" for f in failures] + [""]
