@@ -24,7 +24,9 @@ print("state %s, %.0f Hz, %d cycles, period p99 %.0f us"
       % (s["state"], loop["rate_hz"], loop["cycles"], loop["period_p99_us"]))
 for a in s["axes"]:
     print("  %-12s node %d  %-18s %8d counts"
-          % (a["name"], a["node_id"], a["cia402_state"], a["position_counts"]))'
+          % (a["name"], a["node_id"], a["cia402_state"], a["position_counts"]))
+t = s["telemetry"]
+print("every cycle recorded to %s; live view (Foxglove): %s" % (t["recording"], t["live_url"]))'
 }
 echo "desectd --sim is up (pid $pid, log $run/desectd.log). It boots latched in ESTOP:"
 summary
