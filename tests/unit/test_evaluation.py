@@ -220,3 +220,22 @@ def test_the_report_puts_the_papers_row_beside_ours() -> None:
     ref = paper.row("rectangle", "jacobian")
     assert ref is not None and f"{ref.rmse_pos_mm:.2f}" in text and "0.93 \\| 0.73" in text
     assert "| jacobian | tracker |" in text and "0.30" in text and "`abc`" in text
+
+
+def test_the_other_tables_table_i_run_now_and_table_iii_read(tmp_path) -> None:
+    from tools.lib.evaluation import tables
+    res = tables.hysteresis()                                  # the real cyclic test, ~3 s
+    for m in (0, 50, 100):                                     # docs/twin.md: within ±15 %
+        for metric in ("drift_mm", "hn", "stroke_mm"):
+            assert abs(res[f"table1_load{m}_{metric}_rel_dev"]) < 0.15
+    text = "\n".join(tables.report_lines({"hysteresis": res}))
+    assert "| 50 g |" in text and "0.0134" in text
+    path = tmp_path / "ablation.json"
+    path.write_text('{"settings": {"epochs": 8}, "configs": [{"kind": "gru", "hidden": 64, '
+                    '"layers": 3, "best_val_loss": 0.01, "val_mae": 0.05, '
+                    '"seconds_per_epoch": 1.5, "epochs": 8, "best_epoch": 7}]}')
+    lines = "\n".join(tables.report_lines({"ablation": tables.ablation(path)}))
+    assert "Table III" in lines and "| 3 / GRU | 64 |" in lines and "epochs 8" in lines
+    (tmp_path / "bad.json").write_text('{"rows": []}')
+    with pytest.raises(ValueError, match="not an ablation file"):
+        tables.ablation(tmp_path / "bad.json")

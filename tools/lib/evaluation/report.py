@@ -10,7 +10,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from tools.lib.evaluation import metrics, paper, peg
+from tools.lib.evaluation import metrics, paper, peg, tables
 from tools.lib.evaluation.tasks import HOME, PEG_TRANSFER, Task
 
 HEADER = ("| controller | | Pos X (mm) | Pos Y (mm) | Pos Z (mm) | Ori X (°) | Ori Y (°) "
@@ -94,6 +94,7 @@ def render(doc: dict[str, Any], tasks: list[Task], figures: dict[str, Path],
         lines += _path_tasks(doc, tasks, by_task, figures, base)
     if by_task.get(PEG_TRANSFER):
         lines += peg.report_lines(by_task[PEG_TRANSFER])
+    lines += tables.report_lines(doc.get("tables") or {})
     return "\n".join(lines)
 
 

@@ -7,11 +7,12 @@ from __future__ import annotations
 import itertools
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tools.lib.training.data import Split
-from tools.lib.training.loop import TrainConfig, train_model
-from tools.lib.training.metrics import count_mae
+
+if TYPE_CHECKING:                    # torch only where training runs: the report reads tables
+    from tools.lib.training.loop import TrainConfig
 
 KINDS = ("gru", "lstm")
 HIDDEN = (64, 128, 256)
@@ -26,6 +27,9 @@ def grid() -> list[tuple[str, int, int]]:
 def run_ablation(split: Split, cfg: TrainConfig, counts_per_unit: Any = None,
                  progress: bool = True, configs: list[tuple[str, int, int]] | None = None
                  ) -> list[dict[str, Any]]:
+    from tools.lib.training.loop import train_model
+    from tools.lib.training.metrics import count_mae
+
     rows = []
     for kind, hidden, layers in configs if configs is not None else grid():
         model, result = train_model(kind, hidden, layers, split, cfg, counts_per_unit, progress)
