@@ -69,3 +69,15 @@ def test_quick_peg_transfer_teleoperated_with_the_gru(tmp_path: Path) -> None:
     assert result["rmse_pos_mm"] <= 1.5                       # inside the tolerance when held
     text = md.read_text()
     assert "## Peg transfer" in text and "11.8" in text and "120/120" in text
+
+
+def test_only_the_tables_need_no_robot(tmp_path: Path) -> None:
+    out, md = tmp_path / "tables.json", tmp_path / "tables.md"
+    done = _evaluate("--tasks", "", "--tables", "hysteresis,ablation", "--ablation-json",
+                     str(tmp_path / "missing.json"), "--json", str(out), "--report", str(md),
+                     timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "table ablation left out" in done.stderr            # said, not fatal
+    doc = json.loads(out.read_text())
+    assert doc["results"] == [] and set(doc["tables"]) == {"hysteresis"}
+    assert "## Table I" in md.read_text() and "desectd" not in done.stdout

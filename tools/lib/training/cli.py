@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.data}: {len(ds)} samples, windows train/val/test {sizes['train']}/"
           f"{sizes['val']}/{sizes['test']}, torch threads {torch.get_num_threads()}")
     if args.ablation:
-        return _ablation(args, ds, split, cfg)
+        return _ablation(args, ds, split, cfg, argv)
     command = shlex.join([PROG, *argv])
     for kind in KINDS if args.kind == "all" else (args.kind,):
         _train_one(args, kind, ds, split, cfg, out, command, ctx)
@@ -162,14 +162,16 @@ def _ablation_json(args: argparse.Namespace) -> Path:
     return Path(args.ablation_json) if args.ablation_json else Path(args.out) / "ablation.json"
 
 
-def _ablation(args: argparse.Namespace, ds: Dataset, split: Split, cfg: TrainConfig) -> int:
+def _ablation(args: argparse.Namespace, ds: Dataset, split: Split, cfg: TrainConfig,
+              argv: list[str]) -> int:
     cfg = dataclasses.replace(cfg, epochs=args.ablation_epochs or cfg.epochs)
     rows = run_ablation(split, cfg, np.asarray(ds.meta["counts_per_unit"]),
                         progress=not args.no_progress)
     json_path = _ablation_json(args)
     settings = {**dataclasses.asdict(cfg), "dataset": str(args.data),
                 "dataset_sha256": ds.sha256, "windows": split.sizes(),
-                "threads": torch.get_num_threads()}
+                "threads": torch.get_num_threads(),
+                "command": shlex.join([PROG, *argv])}
     md_path = write_ablation(rows, json_path, settings)
     print(markdown_table(rows), end="")
     print(f"wrote {json_path} and {md_path}")
