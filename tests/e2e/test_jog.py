@@ -18,7 +18,7 @@ import pytest
 from prompt_toolkit.input import create_pipe_input
 from prompt_toolkit.output import DummyOutput
 
-from daemon.client import ApiClient, ApiError
+from daemon.client import ApiClient
 from safety.pendant import load_key
 from tests.e2e.conftest import KEY_FILE, ROOT, DaemonProc
 from tests.unit.test_jog import LEFT, RIGHT, Harness
@@ -83,12 +83,6 @@ def test_reset_enable_jog_identify_and_the_window(jog: Harness, daemon_sim: Daem
 
 def test_zero_here_and_auto_reset(jog: Harness, daemon_sim: DaemonProc) -> None:
     h, d = jog, daemon_sim
-    try:
-        d.call("calibration.get")
-    except ApiError as exc:
-        if exc.code == -32601:
-            pytest.skip("this desectd has no calibration.get/zero yet")
-        raise
     h.wait(lambda: h.model.calibration_available, "calibration.get", 20)
     assert not any(a.zeroed for a in h.model.axes)
     _enable(h)

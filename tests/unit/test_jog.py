@@ -24,19 +24,6 @@ UNITS = {"rotation": ("deg", 22528 / 180.0)}
 RIGHT, LEFT, UP, DOWN = b"\x1b[C", b"\x1b[D", b"\x1b[A", b"\x1b[B"
 
 
-def wait_for(predicate: Callable[[], Any], timeout: float = 10.0, what: str = "") -> Any:
-    """Poll ``predicate`` until it is true (returns its value) or the deadline passes."""
-    deadline = time.monotonic() + timeout
-    pause = threading.Event()
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what or predicate}")
-        pause.wait(0.005)
-
-
 # --------------------------------------------------------------------------- fake daemon
 class FakeApi:
     """Enough of desectd for the tool: states, jog, move_counts, calibration.get/zero.
@@ -336,8 +323,22 @@ def test_zero_plan_names_the_axes_and_warns_out_of_band() -> None:
 
 # --------------------------------------------------------------------------- the UI
 class Harness:
-    def __init__(self, ui: JogUI, api: FakeApi, inp: Any) -> None:
+    """Drives the real Application; waits on its redraws (every change of what it shows,
+    and every status poll, ends in ``app.invalidate``), never on a fixed sleep."""
+
+    def __init__(self, ui: JogUI, api: Any, inp: Any) -> None:
         self.ui, self.api, self.inp = ui, api, inp
+        self._redraws = 0
+        self._redrawn = threading.Condition()
+        invalidate = ui.app.invalidate
+
+        def counted() -> None:
+            invalidate()
+            with self._redrawn:
+                self._redraws += 1
+                self._redrawn.notify_all()
+
+        ui.app.invalidate = counted                     # type: ignore[method-assign]
 
     @property
     def model(self) -> JogModel:
@@ -354,7 +355,18 @@ class Harness:
         return all(a.goal is not None for a in self.model.axes) and bool(self.model.axes)
 
     def wait(self, predicate: Callable[[], Any], what: str = "", timeout: float = 10.0) -> Any:
-        return wait_for(predicate, timeout, what)
+        """``predicate`` re-checked after each redraw until true (its value) or the deadline."""
+        deadline = time.monotonic() + timeout
+        while True:
+            seen = self._redraws
+            value = predicate()
+            if value:
+                return value
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError(f"timed out waiting for {what or predicate}")
+            with self._redrawn:
+                self._redrawn.wait_for(lambda: self._redraws != seen, left)
 
     def wait_message(self, text: str) -> str:
         """``text`` in one of the messages on the screen: that message."""

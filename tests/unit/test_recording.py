@@ -216,7 +216,7 @@ def test_file_cut_inside_a_chunk_keeps_the_complete_chunks(tmp_path: Path) -> No
 
 
 def test_foxglove_sdk_recording_read_closed_and_unclosed(tmp_path: Path) -> None:
-    foxglove = pytest.importorskip("foxglove")
+    import foxglove                       # a dependency of the daemon: never skipped
     from foxglove.mcap import MCAPWriteOptions
 
     ctx = foxglove.Context()

@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import json
 import threading
-import time
 
 import pytest
 import websockets
@@ -53,18 +52,21 @@ def test_every_cycle_becomes_one_message_with_the_metadata(tmp_path) -> None:
 
 def test_a_full_backlog_drops_and_counts_instead_of_growing(tmp_path, monkeypatch) -> None:
     monkeypatch.setattr(telemetry, "MAX_BACKLOG", 50)
-    gate = threading.Event()
+    gate, drained = threading.Event(), threading.Event()
+    expanded, queued = [0], [0]
 
     def slow_expand(extras, t):            # the recorder thread is stuck until the gate opens
         gate.wait(10)
+        expanded[0] += 1
+        if expanded[0] == queued[0]:
+            drained.set()                  # every queued row has been taken
         return _expand(extras, t)
 
     rec = Recorder(tmp_path / "r.mcap", {}, slow_expand, lambda: None)
     _record(rec, 200)
+    queued[0] = 200 - rec.dropped
     gate.set()
-    deadline = time.monotonic() + 20
-    while rec.status()["backlog"] and time.monotonic() < deadline:
-        gate.wait(0.01)
+    assert drained.wait(20)
     _record(rec, 10, start=200)
     rec.close()
     msgs = _messages(tmp_path / "r.mcap")
