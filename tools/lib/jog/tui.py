@@ -22,7 +22,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from prompt_toolkit.application import Application
 from prompt_toolkit.filters import Condition
@@ -36,6 +36,8 @@ from prompt_toolkit.styles import Style
 
 from daemon.client import ApiError
 from tools.lib.jog.model import JogModel
+
+_P = TypeVar("_P")          # one of the model's plans (each has .allowed and .reason)
 
 METHOD_NOT_FOUND = -32601
 
@@ -300,12 +302,26 @@ class JogUI:
             return True
         return False
 
-    def jog(self, direction: int) -> None:
+    def _planned(self, make: Callable[[], _P]) -> _P | None:
+        """The plan for a key, or None (and the screen says why) when busy or refused."""
         if self._refuse_busy():
-            return
-        plan = self.model.plan_jog(direction)
+            return None
+        plan = make()
         if not plan.allowed:
             self.say(plan.reason or "refused", "warn")
+            return None
+        return plan
+
+    def _still_allowed(self, plan: Any, what: str) -> bool:
+        """After a confirmation: things may have changed while the question was up."""
+        if self.busy is not None or not plan.allowed:
+            self.say(f"{what}: {plan.reason or f'{self.busy} is running'}", "warn")
+            return False
+        return True
+
+    def jog(self, direction: int) -> None:
+        plan = self._planned(lambda: self.model.plan_jog(direction))
+        if plan is None:
             return
         if plan.needs_confirm:
             self.ask(f"Jog {plan.axis} by {plan.counts:+d} counts (more than "
@@ -315,12 +331,8 @@ class JogUI:
         self._send_jog(plan.axis, plan.counts)
 
     def _confirmed_jog(self, axis: str, counts: int) -> None:
-        """Checked again: things may have changed while the question was up."""
-        plan = self.model.plan_jog(1, axis, counts)
-        if self.busy is not None or not plan.allowed:
-            self.say(f"not sent: {plan.reason or f'{self.busy} is running'}", "warn")
-            return
-        self._send_jog(axis, counts)
+        if self._still_allowed(self.model.plan_jog(1, axis, counts), "not sent"):
+            self._send_jog(axis, counts)
 
     def _send_jog(self, axis: str, counts: int) -> None:
         self.model.begin_jog(axis, counts)
@@ -338,11 +350,8 @@ class JogUI:
         self.workers.submit(lambda c: c.call("jog", {"axis": axis, "counts": counts}), done)
 
     def identify(self) -> None:
-        if self._refuse_busy():
-            return
-        plan = self.model.plan_identify()
-        if not plan.allowed:
-            self.say(plan.reason or "refused", "warn")
+        plan = self._planned(self.model.plan_identify)
+        if plan is None:
             return
         axis, steps = plan.axis, plan.steps
         for s in steps:
@@ -373,11 +382,8 @@ class JogUI:
         self._submit(run, done, busy=f"identify {axis}")
 
     def auto_reset(self) -> None:
-        if self._refuse_busy():
-            return
-        plan = self.model.plan_auto_reset()
-        if not plan.allowed:
-            self.say(plan.reason or "refused", "warn")
+        plan = self._planned(self.model.plan_auto_reset)
+        if plan is None:
             return
         moves = ", ".join(f"{n} {g}" for n, g in (
             (a.name, a.expected_goal) for a in self.model.axes) if g)
@@ -386,8 +392,7 @@ class JogUI:
 
     def _run_auto_reset(self) -> None:
         plan = self.model.plan_auto_reset()          # again: the answer may come late
-        if self.busy is not None or not plan.allowed:
-            self.say(f"not started: {plan.reason or f'{self.busy} is running'}", "warn")
+        if not self._still_allowed(plan, "not started"):
             return
 
         def run(c: Any) -> Any:
@@ -412,11 +417,8 @@ class JogUI:
         self._submit(run, done, busy="auto-reset")
 
     def zero(self, all_axes: bool) -> None:
-        if self._refuse_busy():
-            return
-        plan = self.model.plan_zero(all_axes)
-        if not plan.allowed:
-            self.say(plan.reason or "refused", "warn")
+        plan = self._planned(lambda: self.model.plan_zero(all_axes))
+        if plan is None:
             return
         self.ask(plan.question, lambda: self._run_zero(plan.axes))
 
