@@ -69,16 +69,6 @@ class TeleopCommand:
     at_boundary: bool
 
 
-def project_into_dome(p: FloatArray, dome: Dome) -> FloatArray:
-    """The nearest point of the dome along the radial and axial directions (exact on the
-    side wall's cylinder-like part, conservative near the top): a continuous boundary."""
-    y = min(max(p[1] - dome.base_y_mm, 0.0), dome.height_mm)
-    r_max = dome.radius_mm * math.sqrt(max(0.0, 1.0 - (y / dome.height_mm) ** 2))
-    r = math.hypot(p[0], p[2])
-    k = 1.0 if r <= r_max else r_max / r
-    return np.array([p[0] * k, y + dome.base_y_mm, p[2] * k])
-
-
 class TeleopMapping:
     def __init__(self, settings: TeleopSettings, dome: Dome, tip_position: FloatArray,
                  tip_rotation: FloatArray, gripper: float = 0.0) -> None:
@@ -126,7 +116,7 @@ class TeleopMapping:
         A = self._A
         wanted = p_t0 + self.scale * (A @ (master_p - p_m0))
         wanted_R = A @ R_m @ R_m0.T @ A.T @ R_t0
-        inside = project_into_dome(wanted, self.dome)
+        inside = self.dome.clamp(wanted)
         self.position = self.position + _clamp(inside - self.position, s.max_step_mm)
         w = so3_log(wanted_R @ self.rotation.T)
         self.rotation = so3_exp(_clamp(w, math.radians(s.max_step_deg))) @ self.rotation

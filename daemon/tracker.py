@@ -50,12 +50,12 @@ class Tracker:
     def task_pose(self) -> tuple[np.ndarray, np.ndarray, float] | None:
         """(position mm, rotation matrix, age s) of the tip in the task frame, or None when
         the latest sample is not valid (the controllers' feedback input)."""
-        sample, handle = self.tip()
-        if handle is None:
+        sample = self.driver.latest
+        pose = self.pose_dict(sample)
+        if pose is None:
             return None
-        p, q = self.registration.to_task(np.array(handle.position_mm), np.array(handle.quaternion))
-        return (np.asarray(p, dtype=float), quaternion_to_matrix(q),
-                time.monotonic() - sample.time_monotonic)
+        return (np.asarray(pose["position"], dtype=float),
+                quaternion_to_matrix(pose["quaternion"]), time.monotonic() - sample.time_monotonic)
 
     def latest(self) -> Any:
         """The driver's latest sample (a reference: telemetry expands it later)."""

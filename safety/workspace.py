@@ -26,12 +26,24 @@ class Dome:
     height_mm: float = 45.0       # paper: 45 mm high
     base_y_mm: float = 0.0        # ASSUMED: the base on the task X-Z plane through home
 
+    def radius_at(self, y: float) -> float:
+        """The dome's radius at height ``y`` above its base (0 outside 0..H)."""
+        return self.radius_mm * math.sqrt(max(0.0, 1 - (y / self.height_mm) ** 2))
+
     def contains(self, p: Sequence[float], tol_mm: float = 1e-9) -> bool:
         """Inside the half-ellipsoid x²+z² ≤ R²(1 − (y/H)²), 0 ≤ y ≤ H (y from the base)."""
         x, y, z = p[0], p[1] - self.base_y_mm, p[2]
         if not -tol_mm <= y <= self.height_mm + tol_mm:
             return False
-        return math.hypot(x, z) <= self.radius_mm * math.sqrt(max(0.0, 1 - (y / self.height_mm) ** 2)) + tol_mm
+        return math.hypot(x, z) <= self.radius_at(y) + tol_mm
+
+    def clamp(self, p: Sequence[float]) -> np.ndarray:
+        """``p`` moved into the dome along the axial, then the radial direction: identity
+        inside, continuous across the boundary (teleoperation's wall)."""
+        y = min(max(p[1] - self.base_y_mm, 0.0), self.height_mm)
+        r, r_max = math.hypot(p[0], p[2]), self.radius_at(y)
+        k = 1.0 if r <= r_max else r_max / r
+        return np.array([p[0] * k, y + self.base_y_mm, p[2] * k])
 
     def why_outside(self, p: Sequence[float]) -> str | None:
         if self.contains(p):

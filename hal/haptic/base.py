@@ -271,7 +271,7 @@ class HapticMaster(ABC):
                 self._send(np.zeros(3), 0.0)
             finally:
                 self._open_flag = False
-                self._closed = True
+                self._closed = True          # also when the backend's close raises
                 self._close()
         self._closed = True
 

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from controllers.trajectory import min_jerk
 from hal.haptic.base import (
     DEFAULT_MAX_FORCE_N, DEFAULT_MAX_GRIPPER_FORCE_N, Clock, FloatArray, HapticSample,
     SimulatedMaster, slerp, unit_quaternion,
@@ -44,12 +45,6 @@ __all__ = [
     "Reach", "Hold", "Clutch", "Gripper", "Presence", "Buttons", "Segment", "OperatorInput",
     "Operator", "ScriptedMaster", "min_jerk", "parse_script",
 ]
-
-
-def min_jerk(tau: float) -> float:
-    """Minimum-jerk progress 0..1 for normalised time ``tau`` (clipped to [0, 1])."""
-    x = min(1.0, max(0.0, tau))
-    return x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
 
 
 def _duration(v: float, what: str) -> float:

@@ -275,14 +275,6 @@ class UdpHapticMaster(HapticMaster):
         with self._cv:
             return self._cv.wait_for(lambda: self._processed >= count, timeout_s)
 
-    @property
-    def datagrams_handled(self) -> int:
-        return self._processed
-
-    def reset_sequence(self) -> None:
-        """Accept the next datagram whatever its sequence (e.g. after replacing the sender)."""
-        self._last_seq = None
-
     def _read(self) -> HapticSample:
         s = self._sample
         now = self.clock()

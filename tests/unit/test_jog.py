@@ -160,11 +160,6 @@ def _ready(model: JogModel, positions: dict[str, int] | None = None) -> JogModel
     return model
 
 
-def test_kinematic_axes_match_the_controllers() -> None:
-    from controllers.kinematics import KINEMATIC_AXES
-    assert jm.KINEMATIC_AXES == KINEMATIC_AXES
-
-
 def test_step_is_clamped_halved_and_doubled() -> None:
     m = JogModel(step=500)
     assert m.double_step() == 1000 and m.halve_step() == 500

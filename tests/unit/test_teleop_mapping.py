@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from controllers.kinematics import matrix_to_quaternion, so3_exp, so3_log
-from controllers.teleop import DEVICE_TO_TASK, TeleopMapping, TeleopSettings, project_into_dome
+from controllers.teleop import DEVICE_TO_TASK, TeleopMapping, TeleopSettings
 from safety.workspace import Dome
 
 Q0 = np.array([1.0, 0.0, 0.0, 0.0])
@@ -114,11 +114,11 @@ def test_invalid_samples_hold_with_zero_force() -> None:
     assert not cmd.engaged and not np.any(cmd.force)
 
 
-def test_project_into_dome_is_identity_inside() -> None:
+def test_the_dome_clamp_is_identity_inside() -> None:
     dome = Dome(30.0, 45.0)
     p = np.array([5.0, 10.0, -3.0])
-    assert np.allclose(project_into_dome(p, dome), p)
-    assert project_into_dome(np.array([0.0, -5.0, 0.0]), dome)[1] == 0.0
+    assert np.allclose(dome.clamp(p), p)
+    assert dome.clamp(np.array([0.0, -5.0, 0.0]))[1] == 0.0
 
 
 @pytest.mark.parametrize("kw", [{"scale": 0.4}, {"max_step_mm": 0}, {"max_force_n": -1},

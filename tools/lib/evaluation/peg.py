@@ -17,7 +17,6 @@ cue to the start of that hold. ``TIMEOUT_S`` without success is a failed transfe
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -69,7 +68,7 @@ def peg_positions() -> FloatArray:
 
 
 def reachable_pegs(dome: Dome) -> FloatArray:
-    r_max = dome.radius_mm * math.sqrt(1.0 - (BOARD_Y / dome.height_mm) ** 2) - REACH_MARGIN_MM
+    r_max = dome.radius_at(BOARD_Y - dome.base_y_mm) - REACH_MARGIN_MM
     pegs = peg_positions()
     return pegs[np.hypot(pegs[:, 0], pegs[:, 2]) <= r_max]
 

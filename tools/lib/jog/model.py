@@ -27,9 +27,10 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-#: The six axes ``move_counts`` drives (controllers.kinematics.KINEMATIC_AXES; a unit test
-#: keeps the two equal); the others (the forceps) are reset with ``jog``.
-KINEMATIC_AXES = ("prox_0", "prox_90", "dist_45", "dist_135", "rotation", "translation")
+import numpy as np
+
+from controllers.kinematics import KINEMATIC_AXES, quaternion_to_matrix, so3_log
+
 HOME_POSE: dict[str, list[float]] = {"position": [0.0, 0.0, 0.0],
                                      "quaternion": [1.0, 0.0, 0.0, 0.0]}
 BAND_MM = 0.5               # the paper's calibration band
@@ -56,25 +57,10 @@ class PoseError:
         return self.position_mm <= band_mm and self.rotation_deg <= band_deg
 
 
-def _unit_quaternion(q: Sequence[float]) -> tuple[float, float, float, float]:
-    if len(q) != 4:
-        raise ValueError("a quaternion has 4 components [w, x, y, z]")
-    n = math.sqrt(sum(float(c) * float(c) for c in q))
-    if not n > 0.0 or not math.isfinite(n):
-        raise ValueError("a zero or non-finite quaternion")
-    return (float(q[0]) / n, float(q[1]) / n, float(q[2]) / n, float(q[3]) / n)
-
-
 def rotation_angle_deg(q: Sequence[float], target: Sequence[float]) -> float:
     """Angle of the rotation from ``target`` to ``q`` (both [w, x, y, z]), in [0, 180]."""
-    w1, x1, y1, z1 = _unit_quaternion(target)
-    w2, x2, y2, z2 = _unit_quaternion(q)
-    # conj(target) * q
-    w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
-    x = w1 * x2 - x1 * w2 - y1 * z2 + z1 * y2
-    y = w1 * y2 + x1 * z2 - y1 * w2 - z1 * x2
-    z = w1 * z2 - x1 * y2 + y1 * x2 - z1 * w2
-    return math.degrees(2.0 * math.atan2(math.sqrt(x * x + y * y + z * z), abs(w)))
+    R = quaternion_to_matrix(q) @ quaternion_to_matrix(target).T
+    return math.degrees(float(np.linalg.norm(so3_log(R))))
 
 
 def pose_error(pose: Mapping[str, Any], target: Mapping[str, Any] = HOME_POSE) -> PoseError:
@@ -138,7 +124,6 @@ class AxisState:
     cia402_state: str | None = None
     anchor: int | None = None          # position at the session's start
     zeroed: bool | None = None         # None: unknown (no calibration.get yet / none)
-    zero_offset: int | None = None
     goal: int | None = None            # where the last command sends it; None: re-learning
     pending: int = 0                   # counts of jogs sent but not answered yet
     _seen_target: int | None = field(default=None, repr=False)
@@ -228,7 +213,7 @@ class JogModel:
         if calibration is None:
             self.calibration, self.calibration_available = None, False
             for a in self.axes:
-                a.zeroed, a.zero_offset = False, None
+                a.zeroed = False
             return
         self.calibration = {"path": calibration.get("path"), "time": calibration.get("time"),
                             "axes": dict(calibration.get("axes") or {})}
@@ -241,7 +226,6 @@ class JogModel:
         for a in self.axes:
             entry = entries.get(a.name) or {}
             a.zeroed = bool(entry.get("zeroed", False))
-            a.zero_offset = entry.get("zero_offset_counts")
 
     def invalidate_goals(self) -> int:
         """Something other than a jog moved the axes: re-learn the goals; the new epoch."""
