@@ -77,6 +77,7 @@ class TeleopSession:
         self.last_command: TeleopCommand | None = None
         self.ended: str | None = None
         self.forceps_errors = 0
+        self._ending = False
         self._stop = threading.Event()
         self._end_lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="teleop", daemon=True)
@@ -144,16 +145,19 @@ class TeleopSession:
             self.forceps_errors += 1            # the robot left ENABLED: the motion ends too
 
     def _end(self, reason: str) -> None:
+        """Release everything, then publish ``ended``: a reader that sees the session
+        ended also sees the master closed and zero force."""
         with self._end_lock:                    # the thread and teleop.stop may both end it
-            if self.ended is not None:
+            if self._ending:
                 return
-            self.ended = reason
+            self._ending = True
         self.runner.cancel(reason)
         self.robot.liveness.unregister(LIVENESS)
         try:
             self.master.set_force(np.zeros(3))
         finally:
             self.master.close()
+            self.ended = reason
         log.info("teleop.ended", reason=reason, steps=self.steps)
 
     def status(self) -> dict[str, Any]:
