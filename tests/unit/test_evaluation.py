@@ -239,3 +239,35 @@ def test_the_other_tables_table_i_run_now_and_table_iii_read(tmp_path) -> None:
     (tmp_path / "bad.json").write_text('{"rows": []}')
     with pytest.raises(ValueError, match="not an ablation file"):
         tables.ablation(tmp_path / "bad.json")
+
+
+def _doc(entries: list, commit: str, **protocol) -> dict:
+    return {"results": entries, "machine": "m", "commit": commit, "created": f"at {commit}",
+            "command": f"tools/evaluate ({commit})", "source": "sim", "speed_mm_s": SPEED,
+            "quick": True, "sample_hz": 20.0, **protocol}
+
+
+def test_merge_carries_only_the_missing_pairs_marked_and_refuses_another_protocol(tmp_path) -> None:
+    from tools.lib.evaluation import merging
+    task = tasks.build("rectangle", SPEED, quick=True)
+    runs = {name: RunRecord(name, task, 0, [_record(task.legs[0], [off, 0, 0], [0, 0, 0],
+                                                    controller=name)])
+            for name, off in (("jacobian", 0.5), ("gru", 0.2))}
+    old_gru = dict(result_entry("gru", "gru", [runs["jacobian"]]))       # superseded below
+    earlier = _doc([result_entry("jacobian", "jacobian", [runs["jacobian"]]), old_gru], "old")
+    path = tmp_path / "earlier.json"
+    path.write_text(__import__("json").dumps(earlier))
+    now = _doc([result_entry("gru", "gru", [runs["gru"]])], "new")
+    merged = merging.merge(now, merging.load(path), path)
+    assert [(e["controller"], e.get("carried_from", {}).get("commit")) for e in merged["results"]] \
+        == [("jacobian", "old"), ("gru", None)]
+    assert merged["results"][1]["rmse_pos_mm"] == pytest.approx(0.2)     # this run's gru
+    again = merging.merge(_doc([], "newer"), merged, "merged.json")      # provenance kept
+    assert again["results"][0]["carried_from"]["commit"] == "old"
+    text = report.render(merged, [task], {}, Path("."))
+    assert "| 1/1 † |" in text and "† jacobian: carried (`--merge`) from `tools/evaluate (old)`" in text
+    with pytest.raises(merging.MergeError, match="speed_mm_s"):
+        merging.merge(_doc([], "fast", speed_mm_s=8.0), earlier, path)
+    (tmp_path / "bad.json").write_text('{"results": 3}')
+    with pytest.raises(merging.MergeError, match="not the JSON of tools/evaluate"):
+        merging.load(tmp_path / "bad.json")

@@ -9,7 +9,7 @@ from controllers.kinematics import counts_to_joints, fk
 from controllers.trajectory import peak_speed_factor
 from daemon.config import load_config
 from safety.workspace import Dome
-from tools.lib.excitation import Excitation
+from tools.lib.excitation import Excitation, ExcitationSpace
 
 CTX = ControlContext.from_config(load_config("config/sim.toml"))
 
@@ -33,3 +33,28 @@ def test_the_same_seed_gives_the_same_waypoints() -> None:
     b = Excitation(CTX, Dome(), seed=5).chunk(np.zeros(6), 20.0)
     c = Excitation(CTX, Dome(), seed=6).chunk(np.zeros(6), 20.0)
     assert np.array_equal(a[0], b[0]) and not np.array_equal(a[0][:1], c[0][:1])
+
+
+def _tool_tilts_deg(points: np.ndarray) -> np.ndarray:
+    """Angle of each waypoint's nominal tool axis (R[:, 1]) from +Y."""
+    axes = np.array([fk(counts_to_joints(u, CTX.geometry, CTX.counts_per_unit),
+                        CTX.geometry)[1][:, 1] for u in points])
+    return np.degrees(np.arccos(np.clip(axes[:, 1], -1.0, 1.0)))
+
+
+def test_pose_waypoints_keep_the_tool_within_the_tilt_and_joint_ones_go_beyond() -> None:
+    poses = Excitation(CTX, Dome(), seed=4, space=ExcitationSpace(task_fraction=1.0))
+    joints = Excitation(CTX, Dome(), seed=4, space=ExcitationSpace(task_fraction=0.0))
+    tilt = poses.space.tilt_deg
+    assert np.all(_tool_tilts_deg(poses.chunk(np.zeros(6), 60.0)[0]) <= tilt + 1e-6)
+    assert np.any(_tool_tilts_deg(joints.chunk(np.zeros(6), 120.0)[0]) > tilt + 10.0)
+
+
+def test_some_waypoints_are_rests_and_some_lie_near_the_straight_home_pose() -> None:
+    exc = Excitation(CTX, Dome(), seed=2)
+    points, times = exc.chunk(np.zeros(6), 600.0)
+    repeats = np.all(points[1:] == points[:-1], axis=1)
+    assert repeats.any() and np.all(np.diff(times)[repeats] >= exc.space.rest_s[0])
+    heights = [fk(counts_to_joints(u, CTX.geometry, CTX.counts_per_unit), CTX.geometry)[0][1]
+               for u in points]
+    assert min(heights) < exc.space.dome_margin_mm       # the dome's base band is covered

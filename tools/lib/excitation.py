@@ -1,11 +1,21 @@
 """Random motor-space trajectories for data acquisition (the paper's Monte-Carlo sampling).
 
-Waypoints drawn uniformly in a box of bending (per segment, any direction), rotation and
-translation, kept only when the nominal model puts the tip — at the waypoint and along the
+Waypoints drawn either in a box of bending (per segment, any direction), rotation and
+translation, or, a fraction ``task_fraction`` of them, as tip poses (a point in the dome,
+the tool axis tilted up to ``tilt_deg`` from +Y in any direction, a little roll) solved by
+the nominal inverse kinematics, so the poses the tasks and the operator use are covered
+densely, not only by chance; kept only when the nominal model puts the tip — at the waypoint and along the
 straight motor-space segment to it — inside the training dome (shrunk by a margin, since the
 real tip differs from the model). Durations are random too, but never so short that an axis
 would need more than ``speed_fraction`` of its velocity limit on the min-jerk segment.
 Deterministic for a seed.
+
+The space covers what the evaluation and the operator ask of a learned controller: the
+straight home pose (translation from 0 mm, bending near 0: the bend magnitude is drawn with
+density falling off less steeply towards 0 than uniform-in-the-disc, which leaves almost no
+straight samples), bends up to 85° (the paper's task B tilts the tool 30° at 8 mm, which
+takes ~86° of distal bend on the nominal model, near the 90° bending limit), and rests at a
+waypoint (holds, as in task B) as well as motion.
 """
 
 from __future__ import annotations
@@ -16,17 +26,24 @@ from dataclasses import dataclass
 import numpy as np
 
 from controllers.base import ControlContext
-from controllers.kinematics import FloatArray, counts_to_joints, fk, joints_to_counts
+from controllers.kinematics import (FloatArray, counts_to_joints, fk, ik, joints_to_counts,
+                                    so3_exp)
 from controllers.trajectory import peak_speed_factor
 from safety.workspace import Dome
 
 
 @dataclass(frozen=True)
 class ExcitationSpace:
-    max_bend_deg: float = 60.0           # per segment
+    max_bend_deg: float = 85.0           # per segment (the bending limit faults at 90°)
+    bend_exponent: float = 0.75          # bend = max · U^e: 0.5 uniform in the disc, 1 in magnitude
     rotation_deg: float = 60.0           # +- about the instrument axis
-    translation_mm: tuple[float, float] = (4.0, 28.0)
+    translation_mm: tuple[float, float] = (0.0, 28.0)
     segment_s: tuple[float, float] = (1.0, 3.0)
+    rest_probability: float = 0.2        # after a waypoint, hold it for ...
+    rest_s: tuple[float, float] = (0.5, 2.0)   # ... this long
+    task_fraction: float = 0.5           # waypoints drawn as tip poses (the rest in joints)
+    tilt_deg: float = 35.0               # tool axis from +Y, for those (task B tilts 30°)
+    roll_deg: float = 20.0               # +- about the tool axis, for those
     dome_margin_mm: float = 2.0
     speed_fraction: float = 0.6
     max_tries: int = 1000
@@ -36,21 +53,41 @@ class Excitation:
     def __init__(self, ctx: ControlContext, dome: Dome, seed: int,
                  space: ExcitationSpace | None = None) -> None:
         self.ctx, self.space = ctx, space or ExcitationSpace()
+        # The margin keeps the model's tip off the sides and the top; the base stays (the
+        # straight home pose, where every session starts, lies on it).
         self.inner = Dome(dome.radius_mm - self.space.dome_margin_mm,
-                          dome.height_mm - 2 * self.space.dome_margin_mm,
-                          dome.base_y_mm + self.space.dome_margin_mm)
+                          dome.height_mm - self.space.dome_margin_mm, dome.base_y_mm)
         self.rng = np.random.default_rng(seed)
 
-    def _random_joints(self) -> FloatArray:
+    def _random_joints(self) -> FloatArray | None:
+        if self.rng.uniform() < self.space.task_fraction:
+            return self._random_pose_joints()
         sp, rng = self.space, self.rng
         q = np.zeros(6)
         for i in (0, 2):
-            bend = math.radians(sp.max_bend_deg) * math.sqrt(rng.uniform())   # uniform in the disc
+            bend = math.radians(sp.max_bend_deg) * rng.uniform() ** sp.bend_exponent
             direction = rng.uniform(0.0, 2.0 * math.pi)
             q[i], q[i + 1] = bend * math.cos(direction), bend * math.sin(direction)
         q[4] = math.radians(rng.uniform(-sp.rotation_deg, sp.rotation_deg))
         q[5] = rng.uniform(*sp.translation_mm)
         return q
+
+    def _random_pose_joints(self) -> FloatArray | None:
+        """Joints of a random tip pose, or None where the nominal model cannot reach it."""
+        sp, rng, inner = self.space, self.rng, self.inner
+        while True:
+            p = rng.uniform((-inner.radius_mm, inner.base_y_mm, -inner.radius_mm),
+                            (inner.radius_mm, inner.base_y_mm + inner.height_mm, inner.radius_mm))
+            if inner.contains(p):
+                break
+        direction = rng.uniform(0.0, 2.0 * math.pi)
+        tilt = math.radians(sp.tilt_deg) * math.sqrt(rng.uniform())    # uniform on the cap
+        roll = math.radians(rng.uniform(-sp.roll_deg, sp.roll_deg))
+        R = (so3_exp(tilt * np.array([math.cos(direction), 0.0, math.sin(direction)]))
+             @ so3_exp((0.0, roll, 0.0)))
+        q, info = ik(p, R, np.zeros(6), self.ctx.geometry, limits=self.ctx.joint_limits)
+        bend_ok = all(math.hypot(q[i], q[i + 1]) <= math.radians(sp.max_bend_deg) for i in (0, 2))
+        return q if info.converged and bend_ok else None
 
     def _tip_inside(self, counts: FloatArray) -> bool:
         ctx = self.ctx
@@ -61,7 +98,10 @@ class Excitation:
         """(counts, seconds to reach them from ``start``)."""
         ctx, sp = self.ctx, self.space
         for _ in range(sp.max_tries):
-            counts = joints_to_counts(self._random_joints(), ctx.geometry, ctx.counts_per_unit)
+            q = self._random_joints()
+            if q is None:
+                continue
+            counts = joints_to_counts(q, ctx.geometry, ctx.counts_per_unit)
             if np.any(counts < ctx.min_counts) or np.any(counts > ctx.max_counts):
                 continue
             if not all(self._tip_inside(start + s * (counts - start)) for s in (0.25, 0.5, 0.75, 1.0)):
@@ -79,4 +119,8 @@ class Excitation:
             t += dt
             points.append(here)
             times.append(t)
+            if self.rng.uniform() < self.space.rest_probability:
+                t += float(self.rng.uniform(*self.space.rest_s))
+                points.append(here)
+                times.append(t)
         return np.array(points), np.array(times)

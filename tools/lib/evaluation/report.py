@@ -36,7 +36,7 @@ def _cells(m: dict[str, Any]) -> list[str]:
 def _rows(entry: dict[str, Any], point: str = "") -> list[str]:
     """Ours vs the tracker, ours vs the truth, the paper's row for the controller's kind."""
     ours = entry["points"][point] if point else entry
-    runs = f"{entry['runs']}/{entry['attempts']}"
+    runs = f"{entry['runs']}/{entry['attempts']}" + (" †" if entry.get("carried_from") else "")
     lines = [f"| {entry['controller']} | tracker | " + " | ".join(_cells(ours)) + f" | {runs} |"]
     if ours.get("truth"):
         lines.append("| | truth | " + " | ".join(_cells(ours["truth"])) + f" | {runs} |")
@@ -88,6 +88,7 @@ def render(doc: dict[str, Any], tasks: list[Task], figures: dict[str, Path],
     if doc["quick"]:
         lines += ["**`--quick`**: shortened tasks (see below); not comparable with the paper's "
                   "full paths.", ""]
+    lines += _carried(doc["results"])
     by_task: dict[str, list[dict[str, Any]]] = {}
     for entry in doc["results"]:
         by_task.setdefault(entry["task"], []).append(entry)
@@ -97,6 +98,22 @@ def render(doc: dict[str, Any], tasks: list[Task], figures: dict[str, Path],
         lines += peg.report_lines(by_task[PEG_TRANSFER])
     lines += tables.report_lines(doc.get("tables") or {})
     return "\n".join(lines)
+
+
+def _carried(results: list[dict[str, Any]]) -> list[str]:
+    """Where the rows marked † come from (``--merge``), and that the figures lack them."""
+    origins: dict[tuple[str, str, str], list[str]] = {}
+    for e in results:
+        if e.get("carried_from"):
+            o = e["carried_from"]
+            names = origins.setdefault((o["command"], o["created"], o["commit"]), [])
+            if e["controller"] not in names:
+                names.append(e["controller"])
+    lines = []
+    for (command, created, commit), names in origins.items():
+        lines += [f"† {', '.join(names)}: carried (`--merge`) from `{command}` on {created}, "
+                  f"commit `{commit}`, same protocol; not in this run's figures.", ""]
+    return lines
 
 
 def _path_tasks(doc: dict[str, Any], tasks: list[Task], by_task: dict[str, list[dict[str, Any]]],
