@@ -226,12 +226,14 @@ class MotionApi:
 
     def _check_counts_path(self, counts: FloatArray, ts: FloatArray) -> None:
         ctx = self.ctx
+        present = counts[0]                    # outside a limit already: may come back only
+        lo, hi = np.minimum(ctx.min_counts, present), np.maximum(ctx.max_counts, present)
         for row in counts[1:]:
             for i, name in enumerate(KINEMATIC_AXES):
-                if not ctx.min_counts[i] <= row[i] <= ctx.max_counts[i]:
+                if not lo[i] <= row[i] <= hi[i]:
                     raise app_error(ERR_LIMIT, f"soft limit: {name} to {row[i]:.0f} counts is "
                                     f"outside [{ctx.min_counts[i]:.0f}, {ctx.max_counts[i]:.0f}]")
-            _, violation = self.bending.clip(list(row))
+            _, violation = self.bending.clip(list(row), present)
             if violation is not None:
                 raise app_error(ERR_LIMIT, f"bending limit: {violation}")
         speed = peak_speed_factor * np.abs(np.diff(counts, axis=0)) / np.diff(ts)[:, None]

@@ -220,6 +220,7 @@ class Robot:
             [a.cfg.counts_per_unit for a in self._kinematic],
             config.safety.max_bend_deg) if len(self._kinematic) == len(KINEMATIC_AXES) else None
         self._bending_streak = 0
+        self._bending_sent: list[float] | None = None    # last cycle's kinematic targets
         self._stream: SetpointStream | None = None
         self.liveness = Liveness()
         self.liveness.register("controller", 1.0, "FAULT: the controller missed its inference "
@@ -339,8 +340,9 @@ class Robot:
             raise CommandError(f"{what} of {name} to {goal:.0f} counts leaves the soft limits "
                                f"[{lo}, {hi}]")
         if self._bending is not None and axis in self._kinematic:
-            goals = [a.profile.goal + (goal - start if a is axis else 0) for a in self._kinematic]
-            _, violation = self._bending.clip(goals)
+            present = [a.profile.goal for a in self._kinematic]
+            goals = [g + (goal - start if a is axis else 0) for a, g in zip(self._kinematic, present)]
+            _, violation = self._bending.clip(goals, present)
             if violation is not None:
                 raise CommandError(f"{what} of {name} refused by the bending limit: {violation}")
         axis.profile.goal = goal
@@ -659,15 +661,19 @@ class Robot:
         """Task-space net under every CSP command: segment bending scaled back to its limit.
         Only while all kinematic axes follow targets: a hold is never turned into a move."""
         kin = self._kinematic
-        if self._bending is None or not all(a.following for a in kin):
+        if self._bending is None:
+            return
+        present, self._bending_sent = self._bending_sent, [a.target for a in kin]
+        if not all(a.following for a in kin):
             self._bending_streak = 0
             return
-        clipped, violation = self._bending.clip([a.target for a in kin])
+        clipped, violation = self._bending.clip(self._bending_sent, present)
         if violation is None:
             self._bending_streak = 0
             return
         for axis, value in zip(kin, clipped):
             axis.target = int(round(value))
+        self._bending_sent = [a.target for a in kin]
         self._bending_streak += 1
         if self._bending_streak == 1:
             log.warning("limits.violation", limit="bending", detail=violation)

@@ -61,15 +61,28 @@ class BendingLimit:
         self._to_joints = np.linalg.inv(self._to_counts)
         self.max_rad = math.radians(max_bend_deg)
 
-    def clip(self, counts6: Sequence[float]) -> tuple[list[float], str | None]:
-        """The counts with each segment's bending scaled back to the limit, and which one."""
+    def bends(self, counts6: Sequence[float]) -> tuple[float, float]:
+        """Total bending (rad) of segment 1 and 2 at these counts."""
         q = self._to_joints @ np.asarray(counts6, dtype=float)
+        return math.hypot(q[0], q[1]), math.hypot(q[2], q[3])
+
+    def clip(self, counts6: Sequence[float], present: Sequence[float] | None = None
+             ) -> tuple[list[float], str | None]:
+        """The counts with each segment's bending scaled back to the limit, and which one.
+
+        With ``present`` (the counts the robot is at), a segment already bent past the limit
+        (enabled there, e.g. after a zero or an overshoot) may hold and come back, never bend
+        further: else it could never be moved again."""
+        q = self._to_joints @ np.asarray(counts6, dtype=float)
+        allowed = [self.max_rad] * 2 if present is None else \
+            [max(self.max_rad, b + 1e-9) for b in self.bends(present)]
         violation = None
         for seg, (i, j) in enumerate(((0, 1), (2, 3)), start=1):
             bend = math.hypot(q[i], q[j])
-            if bend > self.max_rad:
-                q[i] *= self.max_rad / bend
-                q[j] *= self.max_rad / bend
+            limit = allowed[seg - 1]
+            if bend > limit:
+                q[i] *= limit / bend
+                q[j] *= limit / bend
                 violation = (f"segment {seg} bending {math.degrees(bend):.1f}° exceeds "
                              f"{math.degrees(self.max_rad):.0f}°")
         if violation is None:

@@ -115,3 +115,21 @@ def test_jog_past_the_bending_limit_is_refused_naming_it(rig) -> None:
     assert not rig.robot.axis_moving("prox_0")
     rig.robot.jog("prox_0", 100000)                       # 63°: fine
     assert rig.wait_for(lambda: not rig.robot.axis_moving("prox_0"), cycles=1000)
+
+
+def test_enabled_past_the_bending_limit_the_segment_holds_and_may_only_come_back(make_rig) -> None:
+    """A posture past the limit (after a zero, an overshoot) must not fault at every enable,
+    or the robot could never be moved back."""
+    def bent(sim) -> None:
+        sim.drives[1].motor.position = 150000.0            # node 1, prox_0: 95° of bending
+    rig = make_rig(sim_setup=bent)
+    rig.bring_up()
+    rig.enable()
+    rig.wait_for(lambda: rig.state() is not RobotState.ENABLED, cycles=20)   # it faulted in 3
+    assert rig.state() is RobotState.ENABLED and "limit" not in rig.fault_codes()
+    with pytest.raises(CommandError, match="bending limit"):
+        rig.robot.jog("prox_0", 2000)                      # further out: refused
+    rig.robot.jog("prox_0", -60000)                        # back inside
+    assert rig.wait_for(lambda: not rig.robot.axis_moving("prox_0"), cycles=1000)
+    assert rig.state() is RobotState.ENABLED, rig.robot.snapshot()["faults"]
+    assert rig.robot.axes[0].drive.position == pytest.approx(90000, abs=50)

@@ -42,3 +42,20 @@ def test_excess_bending_is_scaled_back_keeping_direction_and_other_axes() -> Non
     assert math.degrees(math.hypot(q_out[0], q_out[1])) == pytest.approx(90.0)
     assert q_out[0] == pytest.approx(q_out[1])                       # same direction
     assert q_out[2:] == pytest.approx(q[2:])                         # the rest unchanged
+
+
+def test_a_segment_already_past_the_limit_may_hold_and_come_back_but_not_bend_further() -> None:
+    geom = RobotGeometry()
+    limit = BendingLimit(geom, CPU, max_bend_deg=90.0)
+
+    def counts(deg1: float) -> list[float]:
+        return list(joints_to_counts([math.radians(deg1), 0.0, 0.3, 0.0, 0.0, 5.0], geom, CPU))
+
+    present = counts(95.0)
+    for target in (95.0, 93.0, 40.0):                           # hold, come back
+        out, violation = limit.clip(counts(target), present)
+        assert violation is None and out == counts(target), target
+    out, violation = limit.clip(counts(97.0), present)          # further: back to where it is
+    assert violation.startswith("segment 1 bending 97.0° exceeds 90°")
+    assert math.degrees(limit.bends(out)[0]) == pytest.approx(95.0)
+    assert limit.clip(counts(95.0))[1] is not None              # without the present: the limit
