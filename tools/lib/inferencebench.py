@@ -59,6 +59,9 @@ def time_controller(controller: Controller, ctx: ControlContext, steps: int
     return times, refused
 
 
+BLOCK = 50                     # calls per block in the blocked comparison
+
+
 def torch_vs_onnxruntime(steps: int) -> dict[str, float]:
     """The paper's GRU, eager PyTorch and onnxruntime, one thread each, batch 1."""
     import onnxruntime as ort
@@ -81,20 +84,34 @@ def torch_vs_onnxruntime(steps: int) -> dict[str, float]:
         session = ort.InferenceSession(str(path), session_options(),    # the daemon's settings
                                        providers=["CPUExecutionProvider"])
     feed = {INPUT_NAME: X[:1].astype(np.float32)}
-    t_torch, t_ort = [], []
+    runs = {"torch": lambda: model(x), "ort": lambda: session.run(None, feed)}
+    blocked: dict[str, list[float]] = {"torch": [], "ort": []}
+    mixed: dict[str, list[float]] = {"torch": [], "ort": []}
     with torch.inference_mode():
         for _ in range(50):
             model(x)
             session.run(None, feed)
+        # Blocks of BLOCK calls each, alternating: each framework warm in its own caches,
+        # as a controller thread that runs only its model; both share the same minutes.
+        for _ in range(max(1, steps // BLOCK)):
+            for name, call in runs.items():
+                for _ in range(BLOCK):
+                    t0 = time.perf_counter()
+                    call()
+                    blocked[name].append(time.perf_counter() - t0)
+        # One call each in turn: every call finds the other's weights in the caches.
         for _ in range(steps):
-            t0 = time.perf_counter()
-            model(x)
-            t1 = time.perf_counter()
-            session.run(None, feed)
-            t_ort.append(time.perf_counter() - t1)
-            t_torch.append(t1 - t0)
-    out = {**_percentiles(t_torch, "gru_torch_eager"), **_percentiles(t_ort, "gru_onnxruntime")}
-    out["gru_onnxruntime_speedup_p50"] = out["gru_torch_eager_p50_us"] / out["gru_onnxruntime_p50_us"]
+            for name, call in runs.items():
+                t0 = time.perf_counter()
+                call()
+                mixed[name].append(time.perf_counter() - t0)
+    out = {**_percentiles(blocked["torch"], "gru_torch_eager"),
+           **_percentiles(blocked["ort"], "gru_onnxruntime"),
+           **_percentiles(mixed["torch"], "gru_torch_eager_interleaved"),
+           **_percentiles(mixed["ort"], "gru_onnxruntime_interleaved")}
+    for suffix in ("", "_interleaved"):
+        out[f"gru_onnxruntime_speedup_p50{suffix}"] = (out[f"gru_torch_eager{suffix}_p50_us"]
+                                                       / out[f"gru_onnxruntime{suffix}_p50_us"])
     return out
 
 
