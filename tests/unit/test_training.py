@@ -10,6 +10,7 @@ in well under a minute on two cores.
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -40,7 +41,8 @@ from tools.lib.toolenv import ROOT
 from tools.lib.training import ablation, cli
 from tools.lib.training.data import SPLITS, Split, dataset_windows, split_blocks, truncate
 from tools.lib.training.export import build_metadata, export_onnx, probe_batch, verify
-from tools.lib.training.loop import TrainConfig, fit, history_sigma, perturb_history, train_model
+from tools.lib.training.loop import (JITTER_FRACTION, TrainConfig, fit, history_sigma,
+                                     perturb_history, train_model)
 from tools.lib.training.metrics import count_mae, hold_previous_mae, nominal_mae
 from tools.lib.training.models import Controller, Normalisation
 
@@ -133,13 +135,20 @@ def test_split_blocks_are_contiguous_and_share_no_sample(ds: Dataset, split: Spl
     assert not window_samples(split.train.targets) & set(range(300, 303))
 
 
-def test_history_perturbation_shifts_only_the_commands_one_offset_per_window(split: Split) -> None:
+def test_history_perturbation_shifts_only_the_commands_an_offset_and_a_jitter_per_row(
+        split: Split) -> None:
     sigma = history_sigma(TrainConfig(), CPU)
     out = perturb_history(split.train, sigma, np.random.default_rng(0))
     shift = out.X[:, :, PREVIOUS] - split.train.X[:, :, PREVIOUS]
     assert np.array_equal(out.X[:, :, :PREVIOUS.start], split.train.X[:, :, :PREVIOUS.start])
-    assert np.allclose(shift, shift[:, :1])                      # the same offset in every row
-    assert np.allclose(shift[:, 0].std(0) / sigma, 1.0, atol=0.15)
+    common = shift.mean(axis=1)                                  # per window
+    jitter = shift - common[:, None]
+    total = math.sqrt(1.0 + JITTER_FRACTION ** 2 / HISTORY)      # std of the row mean
+    assert np.allclose(common.std(0) / sigma, total, atol=0.15)
+    # the rows differ: their differences (the history's velocity) are perturbed too
+    row_to_row = np.diff(shift, axis=1).std(axis=(0, 1)) / sigma
+    assert np.allclose(row_to_row, math.sqrt(2.0) * JITTER_FRACTION, atol=0.1)
+    assert np.all(np.abs(jitter).max(axis=(0, 1)) > 0)
     assert np.array_equal(out.Y, split.train.Y)
     assert perturb_history(split.train, history_sigma(TrainConfig(history_noise=0.0), CPU),
                            np.random.default_rng(0)) is split.train

@@ -23,6 +23,8 @@ from tools.lib.training.models import Controller, Normalisation
 
 #: History perturbation per axis, in axis units (mm, mm, mm, mm, deg, mm): see TrainConfig.
 HISTORY_NOISE_UNITS = np.array([0.3, 0.3, 0.3, 0.3, 2.0, 0.5])
+#: Independent noise on every history row, as a fraction of the offset's std: see TrainConfig.
+JITTER_FRACTION = 0.5
 
 
 @dataclass(frozen=True)
@@ -35,8 +37,15 @@ class TrainConfig:
     the previous commands and, run in closed loop on its own outputs, drifts away (measured:
     180 counts MAE teacher-forced, ~7e4 in closed loop on the same data); with the offset it
     must take the absolute command from the pose and the history only for its shape (the
-    direction of motion that selects the hysteresis branch). Validation uses the same
-    perturbation with a fixed seed, so early stopping selects for closed-loop robustness.
+    direction of motion that selects the hysteresis branch). The offset alone leaves the
+    rows' differences exact, and the model learned to continue the history's velocity: run
+    on its own outputs the GRU and LSTM then oscillated, ±1 mm on translation with a ~0.9 s
+    period even while holding a pose (the steps stayed just inside the runner's guard, so
+    the bench counted no refusal). So every row also gets its own noise, std
+    ``JITTER_FRACTION`` of the offset's: the direction of motion must come from the desired
+    poses, and the oscillation is gone (translation step-to-step wobble 21 000 → ~300 counts
+    at rest). Validation uses the same perturbation with a fixed seed, so early stopping
+    selects for closed-loop robustness.
     """
 
     epochs: int = 1500
@@ -97,11 +106,13 @@ def history_sigma(cfg: TrainConfig, counts_per_unit: np.ndarray | None) -> np.nd
 
 def perturb_history(w: Windows, sigma: np.ndarray, rng: np.random.Generator) -> Windows:
     """The windows with one random offset (std ``sigma`` per axis) added to all their
-    command rows; targets unchanged. A zero sigma returns them as they are."""
+    command rows and a smaller one (``JITTER_FRACTION``) to each row; targets unchanged. A
+    zero sigma returns them as they are."""
     if not np.any(sigma):
         return w
     X = w.X.copy()
     X[:, :, PREVIOUS] += rng.normal(size=(len(X), 1, COUNT_FEATURES)) * sigma
+    X[:, :, PREVIOUS] += rng.normal(size=X[:, :, PREVIOUS].shape) * (sigma * JITTER_FRACTION)
     return Windows(X, w.Y, w.targets)
 
 
