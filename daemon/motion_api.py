@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any, Awaitable, Callable
 
@@ -135,13 +136,20 @@ class MotionApi:
             out["tracker_error_mm"] = round(float(np.linalg.norm(seen[0] - target_p)), 4)
         return out
 
-    async def _task_motion(self, label: str, reference: Any, t0: float,
+    async def _task_motion(self, label: str, make_reference: Callable[[float], Any],
                            start_counts: FloatArray) -> dict[str, Any]:
+        """Check the reference, then start it LEAD_S from now: it is built again with its
+        start time after the check, which takes seconds on a long path, so the motion does
+        not begin with the reference already that far ahead of the robot."""
+        t0 = time.monotonic() + LEAD_S
         try:
-            pre = await asyncio.to_thread(check_reference, reference, t0, start_counts,
+            pre = await asyncio.to_thread(check_reference, make_reference(t0), t0, start_counts,
                                           self.ctx, self.dome)
         except PreflightError as exc:
             raise app_error(ERR_LIMIT, f"{label} refused: {exc}") from None
+        except ValueError as exc:
+            raise invalid_params(str(exc)) from None
+        reference = make_reference(time.monotonic() + LEAD_S)
         motion = Motion(label, reference=reference, settle_s=self.settle_s)
         result = await self._run(motion, reference.end_time - time.monotonic() + self.settle_s + 3.0)
         end_p, end_R = reference.pose(reference.end_time)
@@ -155,9 +163,8 @@ class MotionApi:
         start_counts = np.asarray(self.robot.kinematic_commands()[0], dtype=float)
         p0, R0 = self.start_pose(start_counts)
         p1, R1 = parse_pose(require(params, "pose", dict), R0)
-        t0 = time.monotonic() + LEAD_S
-        return await self._task_motion("move_to", PoseMove(p0, R0, p1, R1, t0, duration), t0,
-                                       start_counts)
+        return await self._task_motion(
+            "move_to", lambda t0: PoseMove(p0, R0, p1, R1, t0, duration), start_counts)
 
     async def track(self, params: Any) -> dict[str, Any]:
         """A built-in trajectory (``trajectory``: circle | square, ``size_mm``, ``period_s``)
@@ -166,13 +173,14 @@ class MotionApi:
         self._require_enabled()
         start_counts = np.asarray(self.robot.kinematic_commands()[0], dtype=float)
         p0, R0 = self.start_pose(start_counts)
-        t0 = time.monotonic() + LEAD_S
+        make: Callable[[float], Any]
         try:
             if "trajectory" in (params or {}):
                 size = require(params, "size_mm", float, default=None)
                 period = require(params, "period_s", float, default=None)
-                ref = builtin(require(params, "trajectory", str), p0, R0, t0,
-                              size_mm=size, period_s=period)
+                name = require(params, "trajectory", str)
+                builtin(name, p0, R0, 0.0, size_mm=size, period_s=period)   # bad: refused here
+                make = partial(builtin, name, p0, R0, size_mm=size, period_s=period)
             else:
                 points = require(params, "points", list)
                 times = require(params, "times", list)
@@ -184,10 +192,12 @@ class MotionApi:
                                                  for q in quats]
                 # The present tip is the first waypoint, so the path starts where the robot is.
                 ts = [0.0] + [float(_vector([t], 1, "each time")[0]) for t in times]
-                ref = Waypoints(t0, ts, [p0, *pts], None if Rs is None else [R0, *Rs])
+                rotations = None if Rs is None else [R0, *Rs]
+                Waypoints(0.0, ts, [p0, *pts], rotations)                  # bad: refused here
+                make = partial(Waypoints, times=ts, positions=[p0, *pts], rotations=rotations)
         except ValueError as exc:
             raise invalid_params(str(exc)) from None
-        return await self._task_motion("track", ref, t0, start_counts)
+        return await self._task_motion("track", make, start_counts)
 
     async def move_counts(self, params: Any) -> dict[str, Any]:
         """Motor space: ``counts`` (6 numbers, or {axis: counts}) over ``duration_s``, or

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import math
+import threading
+import time
+
 import pytest
 
-from daemon.client import ApiError
+from daemon.client import ApiClient, ApiError
 
 HOME_Q = [1.0, 0.0, 0.0, 0.0]
 
@@ -83,3 +87,34 @@ def test_closed_loop_jacobian_beats_open_loop_on_the_tracker(enabled) -> None:
     enabled.call("controller.activate", {"name": "jacobian_cl"})
     closed = enabled.call("move_to", target)["tracker_error_mm"]
     assert closed < open_loop and closed < 0.5
+
+
+def test_a_long_track_starts_at_its_first_point_not_one_preflight_later(enabled) -> None:
+    """The reference starts after its preflight check, which takes seconds on a long path:
+    else the robot began seconds behind it (a learned controller refused the jump)."""
+    enabled.call("move_to", {"pose": {"position": [0.0, 10.0, 0.0]}, "duration_s": 3.0})
+    n = 3000                                    # 300 s of points: a preflight of seconds
+    points = [[2.0 * math.sin(i / 50), 10.0, 2.0 * (1 - math.cos(i / 50))] for i in range(n)]
+    times = [0.5 + 0.1 * i for i in range(n)]
+    outcome: dict = {}
+
+    def track() -> None:
+        with ApiClient(enabled.socket) as client:
+            try:
+                outcome["reply"] = client.call("track", {"points": points, "times": times},
+                                               timeout=400.0)
+            except ApiError as exc:
+                outcome["error"] = exc
+
+    worker = threading.Thread(target=track)
+    called = time.monotonic()
+    worker.start()
+    while True:                                 # each status round trip is the wait
+        motion = enabled.call("status")["controller"]["motion"] or {}
+        if motion.get("label") == "track" and motion.get("running"):
+            seen, t0 = time.monotonic(), motion["reference_t0"]
+            break
+    enabled.call("stop_motion")
+    worker.join(10.0)
+    assert seen - called > 0.5                  # the check took a while, else this shows nothing
+    assert t0 >= seen - 0.3                     # the reference began with the motion
