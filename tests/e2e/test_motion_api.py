@@ -93,7 +93,7 @@ def test_a_long_track_starts_at_its_first_point_not_one_preflight_later(enabled)
     """The reference starts after its preflight check, which takes seconds on a long path:
     else the robot began seconds behind it (a learned controller refused the jump)."""
     enabled.call("move_to", {"pose": {"position": [0.0, 10.0, 0.0]}, "duration_s": 3.0})
-    n = 3000                                    # 300 s of points: a preflight of seconds
+    n = 1500                                    # 150 s of points: a preflight of seconds
     points = [[2.0 * math.sin(i / 50), 10.0, 2.0 * (1 - math.cos(i / 50))] for i in range(n)]
     times = [0.5 + 0.1 * i for i in range(n)]
     outcome: dict = {}
@@ -109,12 +109,15 @@ def test_a_long_track_starts_at_its_first_point_not_one_preflight_later(enabled)
     worker = threading.Thread(target=track)
     called = time.monotonic()
     worker.start()
-    while True:                                 # each status round trip is the wait
+    seen = t0 = None
+    while worker.is_alive():
         motion = enabled.call("status")["controller"]["motion"] or {}
         if motion.get("label") == "track" and motion.get("running"):
             seen, t0 = time.monotonic(), motion["reference_t0"]
             break
+        worker.join(0.02)                       # polls, ending early if the track call ends
     enabled.call("stop_motion")
     worker.join(10.0)
+    assert seen is not None, f"the track did not start: {outcome}"
     assert seen - called > 0.5                  # the check took a while, else this shows nothing
     assert t0 >= seen - 0.3                     # the reference began with the motion
