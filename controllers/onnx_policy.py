@@ -29,6 +29,7 @@ import onnxruntime as ort
 from controllers import learned_io as io
 from controllers.base import ControlContext, ControlInput, ControllerError, StepTimer
 from controllers.kinematics import KINEMATIC_AXES, FloatArray, counts_to_joints, fk
+from safety.workspace import BendingLimit
 
 __all__ = ["ModelError", "OnnxModel", "load_model", "LearnedController"]
 
@@ -251,6 +252,8 @@ class LearnedController:
         self._ctx = ctx
         self._max_step_fraction = max_step_fraction
         self._max_step = max_step_fraction * ctx.max_counts_per_s * self.period_s
+        self._bending = BendingLimit(ctx.geometry, ctx.counts_per_unit,
+                                     ctx.joint_limits.theta_max_deg)
         self._pose_dt = [self.period_s * i for i in range(2 - io.HISTORY, 2)]    # -3P .. +P
         self._window = np.zeros(WINDOW_SHAPE)
         self._bias = np.zeros(io.COUNT_FEATURES)            # bumpless-transfer offset
@@ -290,13 +293,18 @@ class LearnedController:
         return ControllerError(f"{self.name}: {problem}")
 
     def _guard(self, out: np.ndarray, start: FloatArray) -> FloatArray:
-        """The model's counts if finite, a feasible step from ``start`` and inside the limits."""
+        """The model's counts if finite, a feasible step from ``start`` and inside the limits
+        (soft limits and bending: a learned output past the bending limit is refused, and the
+        runner falls back, rather than clipped by the cycle until it latches FAULT)."""
         u = out.astype(float)
         ctx = self._ctx
         # One fused test on the common path; NaN fails every comparison, so it lands below.
         if np.all((np.abs(u - start) <= self._max_step) & (u >= ctx.min_counts)
                   & (u <= ctx.max_counts)):
-            return u
+            _, bent = self._bending.clip(u, start)
+            if bent is None:
+                return u
+            raise self._trip(f"{bent} (bending limit)")
         if not np.all(np.isfinite(u)):
             raise self._trip("non-finite output")
         ratio = np.abs(u - start) / self._max_step

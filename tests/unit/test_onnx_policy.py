@@ -349,3 +349,14 @@ def test_a_step_shifts_the_target_rows_and_solves_only_the_new_one(tmp_path: Pat
     np.testing.assert_array_equal(after[:-1, : io.NOMINAL.stop], before[1:, : io.NOMINAL.stop])
     p, R = ref.pose(0.5 + 2 * PERIOD)
     np.testing.assert_allclose(after[-1, :9], np.concatenate([p, R[:, 0], R[:, 1]]))
+
+
+def test_guard_past_the_bending_limit_but_a_segment_already_there_may_hold(tmp_path: Path) -> None:
+    ctl = controller(tmp_path, offset=[10000.0, 0, 0, 0, 0, 0])          # 140000 -> 150000
+    with pytest.raises(ControllerError, match=r"segment 1 bending 95\.\d° exceeds 90° "
+                                              r"\(bending limit\)"):
+        ctl.step(control_input(at_rest([140000.0, 0, 0, 0, 0, 0])))      # 89° -> 95°
+    assert ctl.guard_trips == 1
+    holding = controller(tmp_path, offset=[0.0] * 6)
+    out = holding.step(control_input(at_rest([150000.0, 0, 0, 0, 0, 0])))  # at 95° already
+    assert out[0] == 150000.0
