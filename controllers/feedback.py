@@ -8,7 +8,15 @@ asks the inner controller for the desired pose plus that offset. If the error we
 one sample would remove it; model error, hysteresis and drift change slowly with the pose,
 so they are removed at the tracker rate. Comparing against the model at the *measured*
 counts, rather than against the desired pose, keeps the command latency out of the loop
-(the estimate does not wind up while the robot is still on its way). Safety of the loop:
+(the estimate does not wind up while the robot is still on its way).
+
+That estimate is right for a feed-forward that *is* the nominal model (the Jacobian). A
+learned feed-forward already commands counts away from the nominal model's to correct its
+error, so "model at the measured counts minus tracked" counts that correction a second
+time (measured: the GRU hybrid 2.24 mm / 6.8° on the rectangle against the GRU's 1.3 mm /
+1.7°). For it, ``error="tracking"``: the offset integrates what is left, the desired pose at
+the sample's time minus the tracked pose (the runner's stream reaches each target at its
+time, so that pose is what was being commanded then). Safety of the loop:
 
 * a missing, invalid or stale tracker sample never updates the offset (it holds, it is
   never extrapolated), and nothing is ever computed from a last good pose;
@@ -55,9 +63,12 @@ class TrackerFeedback:
                  gain: float = 0.3,
                  max_offset_mm: float = 5.0, max_offset_deg: float = 10.0,
                  max_age_s: float = 0.1, max_rate_mm_s: float = 2.0,
-                 max_rate_deg_s: float = 4.0) -> None:
+                 max_rate_deg_s: float = 4.0, error: str = "model") -> None:
         if not 0.0 < gain < 1.0:
             raise ValueError(f"gain must be in (0, 1), got {gain}")
+        if error not in ("model", "tracking"):
+            raise ValueError(f"error must be 'model' or 'tracking', got {error!r}")
+        self.error = error
         self.inner, self.ctx, self.kind, self.name = inner, ctx, kind, name
         self.period_s = inner.period_s
         self.gain, self.max_age_s = gain, max_age_s
@@ -93,23 +104,29 @@ class TrackerFeedback:
             return
         since = self.period_s if self._last_sample_t is None else sample_t - self._last_sample_t
         self._last_sample_t = sample_t
-        ctx = self.ctx
-        p_model, R_model = fk(counts_to_joints(inp.measured_counts, ctx.geometry,
-                                               ctx.counts_per_unit), ctx.geometry)
-        e = pose_error(p_model, R_model, inp.tracker_position, inp.tracker_rotation)
+        if self.error == "model":             # the offset is a low-pass of the model error
+            ctx = self.ctx
+            p_model, R_model = fk(counts_to_joints(inp.measured_counts, ctx.geometry,
+                                                   ctx.counts_per_unit), ctx.geometry)
+            e = pose_error(p_model, R_model, inp.tracker_position, inp.tracker_rotation)
+            step_p, step_w = e[:3] - self.dp, e[3:] - self.dw
+        else:                                 # it integrates the remaining tracking error
+            p_ref, R_ref = inp.reference.pose(sample_t)
+            e = pose_error(p_ref, R_ref, inp.tracker_position, inp.tracker_rotation)
+            step_p, step_w = e[:3], e[3:]
         if not np.all(np.isfinite(e)):
             raise ControllerError("non-finite tracker error")
         g = self.gain
         dt = max(since, 0.0)
-        self.dp = _clamp(self.dp + _clamp(g * (e[:3] - self.dp), self.max_rate_mm_s * dt),
+        self.dp = _clamp(self.dp + _clamp(g * step_p, self.max_rate_mm_s * dt),
                          self.max_offset_mm)
-        self.dw = _clamp(self.dw + _clamp(g * (e[3:] - self.dw), self.max_rate_rad_s * dt),
+        self.dw = _clamp(self.dw + _clamp(g * step_w, self.max_rate_rad_s * dt),
                          self.max_offset_rad)
         self.updates += 1
 
     def describe(self) -> dict[str, Any]:
         return {**self.inner.describe(), "name": self.name, "kind": self.kind,
-                "feedforward": self.inner.name, "gain": self.gain,
+                "feedforward": self.inner.name, "gain": self.gain, "error": self.error,
                 "offset_mm": [round(float(v), 4) for v in self.dp],
                 "offset_deg": [round(math.degrees(float(v)), 4) for v in self.dw],
                 "tracker_updates": self.updates, "tracker_skipped": self.skipped}

@@ -29,7 +29,8 @@ def _with_feedback(inner: Controller, ctx: ControlContext, kind: str, name: str,
                    cfg: ControllersConfig) -> TrackerFeedback:
     return TrackerFeedback(inner, ctx, kind=kind, name=name, gain=cfg.feedback_gain,
                            max_offset_mm=cfg.feedback_max_offset_mm,
-                           max_offset_deg=cfg.feedback_max_offset_deg)
+                           max_offset_deg=cfg.feedback_max_offset_deg,
+                           error="model" if kind == "jacobian_cl" else "tracking")
 
 
 def builtin_controllers(ctx: ControlContext, cfg: ControllersConfig) -> list[Controller]:

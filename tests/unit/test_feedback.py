@@ -90,3 +90,36 @@ def test_the_offset_moves_no_faster_than_its_rate_limit() -> None:
         fb.step(_inp(1.0 + k * 0.025, seen=[3.0, 10.0, 0.0]))
     moved = np.abs(np.diff([a[0] for a in inner.asked]))
     assert np.all(moved <= 2.0 * 0.025 + 1e-9) and inner.asked[-1][0] < -0.4
+
+
+def test_a_learned_feedforward_on_target_is_left_alone_and_a_tracking_error_integrated() -> None:
+    """The hybrid's feed-forward commands counts away from the nominal model's on purpose:
+    its feedback must integrate the tracking error, not the nominal model's error."""
+    corrected = AT_REF + np.array([3000.0, 0, 0, 0, 0, 2000.0])   # the model's own correction
+
+    def inp(t: float, seen) -> ControlInput:
+        return ControlInput(t=t, reference=REF, measured_counts=corrected,
+                            history=np.zeros((1, 6)), history_period_s=0.02,
+                            tracker_position=np.asarray(seen, float),
+                            tracker_rotation=np.eye(3), tracker_age_s=0.01)
+    on_target = Recording()
+    fb = TrackerFeedback(on_target, CTX, kind="hybrid", name="h", gain=0.5, error="tracking",
+                         **FAST)
+    for k in range(10):
+        fb.step(inp(1.0 + 0.1 * k, REF.position))             # the tip is where it is wanted
+    assert on_target.asked[-1] == pytest.approx(REF.position, abs=1e-9)
+    model_error = TrackerFeedback(Recording(), CTX, kind="jacobian_cl", name="cl", gain=0.5,
+                                  **FAST)
+    model_error.step(inp(1.0, REF.position))                  # the Jacobian's estimate would move
+    assert np.linalg.norm(model_error.dp) > 0.05
+    behind = Recording()
+    fb = TrackerFeedback(behind, CTX, kind="hybrid", name="h", gain=0.5, error="tracking",
+                         max_offset_mm=2.0, **FAST)
+    for k in range(3):                                        # 0.4 mm short in X, constant
+        fb.step(inp(1.0 + 0.1 * k, REF.position + [-0.4, 0, 0]))
+    assert behind.asked[-1][0] == pytest.approx(3 * 0.5 * 0.4, abs=1e-9)   # integrates
+    for k in range(20):
+        fb.step(inp(2.0 + 0.1 * k, REF.position + [-0.4, 0, 0]))
+    assert behind.asked[-1][0] == pytest.approx(2.0, abs=1e-9)             # up to the clamp
+    with pytest.raises(ValueError, match="error"):
+        TrackerFeedback(Recording(), CTX, kind="hybrid", name="h", error="both")
