@@ -11,11 +11,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controllers.base import ControlContext, ControlInput, ControllerError
+from controllers.base import ControlContext, ControllerError
 from controllers.learned_io import nominal_counts
 from controllers.onnx_policy import LearnedController, load_model
 from controllers.trajectory import Waypoints, builtin
 from daemon.config import load_config
+from tools.lib.inferencebench import closed_loop
 from tools.lib.toolenv import ROOT
 
 CTX = ControlContext.from_config(load_config(ROOT / "config" / "sim.toml"))
@@ -28,22 +29,16 @@ MAX_WOBBLE_DEG = 1.0                 # rotation
 
 def _wobble(controller: LearnedController, reference, start: np.ndarray) -> np.ndarray:
     """Largest step-to-step change of u - m per axis, in axis units."""
-    period = controller.period_s
-    m0 = nominal_counts([start], [np.eye(3)], CTX.geometry, CTX.counts_per_unit,
-                        CTX.joint_limits)[0]
-    history = np.tile(m0, (64, 1))
     corrections = []
-    for k in range(STEPS + 1):
-        inp = ControlInput(t=k * period, reference=reference, measured_counts=history[-1],
-                           history=history, history_period_s=period)
-        if k == 0:
-            controller.reset(inp)
-            continue
+
+    def step(inp):
         u = controller.step(inp)                 # a refusal raises: the test fails
-        p, R = reference.pose((k + 1) * period)
+        p, R = reference.pose(inp.t + controller.period_s)
         m = nominal_counts([p], [R], CTX.geometry, CTX.counts_per_unit, CTX.joint_limits)[0]
         corrections.append(u - m)
-        history = np.vstack([history[1:], u])
+        return u
+
+    closed_loop(controller, CTX, reference, start, STEPS, step)
     steps = np.abs(np.diff(np.array(corrections[SETTLE:]), axis=0)).max(axis=0)
     return steps / np.abs(CTX.counts_per_unit)
 

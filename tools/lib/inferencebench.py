@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from controllers.base import ControlContext, ControlInput, Controller, ControllerError
+from controllers.base import ControlContext, ControlInput, Controller, ControllerError, Reference
+from controllers.kinematics import FloatArray
 from controllers.learned_io import nominal_counts
 from controllers.onnx_policy import LearnedController, load_model, session_options
 from controllers.trajectory import builtin
@@ -31,31 +33,46 @@ def _percentiles(samples_s: list[float], prefix: str) -> dict[str, float]:
             f"{prefix}_max_us": float(a.max())}
 
 
+def closed_loop(controller: Controller, ctx: ControlContext, reference: Reference,
+                start: FloatArray, steps: int, step: Callable[[ControlInput], FloatArray]) -> None:
+    """Reset ``controller`` at rest at ``start`` (nominal counts), then ``steps`` inputs one
+    controller period apart whose command history is what ``step`` returned: the controller
+    run on its own outputs, as in the daemon."""
+    period = controller.period_s
+    at_start = nominal_counts([start], [np.eye(3)], ctx.geometry, ctx.counts_per_unit,
+                              ctx.joint_limits)[0]
+    history = np.tile(at_start, (64, 1))
+    for k in range(steps + 1):
+        inp = ControlInput(t=k * period, reference=reference, measured_counts=history[-1],
+                           history=history, history_period_s=period)
+        if k == 0:
+            controller.reset(inp)
+            continue
+        history = np.vstack([history[1:], step(inp)])
+
+
 def time_controller(controller: Controller, ctx: ControlContext, steps: int
                     ) -> tuple[list[float], int]:
     """Step times along the circle (one step per controller period), and how many steps
     the controller's guards refused (the runner would have fallen back: the previous
     command is then kept, so the run goes on)."""
-    period = controller.period_s
     start = np.array([0.0, 10.0, 0.0])
-    ref = builtin("circle", start, np.eye(3), 0.0, size_mm=5.0, period_s=steps * period)
-    at_start = nominal_counts([start], [np.eye(3)], ctx.geometry, ctx.counts_per_unit,
-                              ctx.joint_limits)[0]
-    history = np.tile(at_start, (64, 1))
-    times, refused = [], 0
-    for k in range(steps + 1):
-        inp = ControlInput(t=k * period, reference=ref, measured_counts=history[-1],
-                           history=history, history_period_s=period)
-        if k == 0:
-            controller.reset(inp)
-            continue
+    ref = builtin("circle", start, np.eye(3), 0.0, size_mm=5.0,
+                  period_s=steps * controller.period_s)
+    times: list[float] = []
+    refused = 0
+
+    def timed(inp: ControlInput) -> FloatArray:
+        nonlocal refused
         t0 = time.perf_counter()
         try:
             out = controller.step(inp)
         except ControllerError:
-            out, refused = history[-1], refused + 1
+            out, refused = inp.commanded_counts, refused + 1
         times.append(time.perf_counter() - t0)
-        history = np.vstack([history[1:], out])
+        return out
+
+    closed_loop(controller, ctx, ref, start, steps, timed)
     return times, refused
 
 
