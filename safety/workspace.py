@@ -74,12 +74,13 @@ class BendingLimit:
         (enabled there, e.g. after a zero or an overshoot) may hold and come back, never bend
         further: else it could never be moved again."""
         q = self._to_joints @ np.asarray(counts6, dtype=float)
-        allowed = [self.max_rad] * 2 if present is None else \
-            [max(self.max_rad, b + 1e-9) for b in self.bends(present)]
+        wanted = (math.hypot(q[0], q[1]), math.hypot(q[2], q[3]))
+        if max(wanted) <= self.max_rad:               # the common case: nothing more to do
+            return list(counts6), None
+        there = self.bends(present) if present is not None else (0.0, 0.0)
         violation = None
         for seg, (i, j) in enumerate(((0, 1), (2, 3)), start=1):
-            bend = math.hypot(q[i], q[j])
-            limit = allowed[seg - 1]
+            bend, limit = wanted[seg - 1], max(self.max_rad, there[seg - 1] + 1e-9)
             if bend > limit:
                 q[i] *= limit / bend
                 q[j] *= limit / bend
