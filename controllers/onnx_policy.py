@@ -228,6 +228,11 @@ def load_model(path: str | Path, ctx: ControlContext) -> OnnxModel:
 #: travel at the velocity limit (it is blended in); more means it is wrong here: refused.
 TAKEOVER_STEPS = 2
 
+#: A learned output this far past the bending limit is scaled back to it, as inverse kinematics
+#: saturates the Jacobian controller at the same limit (a pose at the edge of the reach costs
+#: accuracy there, not the run); further past it the model is wrong here: refused.
+BENDING_MARGIN_DEG = 10.0
+
 
 class LearnedController:
     """A learned model as a :class:`~controllers.base.Controller`.
@@ -249,11 +254,14 @@ class LearnedController:
         self.model = model
         self.timer = StepTimer()
         self.guard_trips = 0
+        self.limited_steps = 0          # outputs scaled back to the bending limit
         self._ctx = ctx
         self._max_step_fraction = max_step_fraction
         self._max_step = max_step_fraction * ctx.max_counts_per_s * self.period_s
         self._bending = BendingLimit(ctx.geometry, ctx.counts_per_unit,
                                      ctx.joint_limits.theta_max_deg)
+        self._bending_refused = BendingLimit(ctx.geometry, ctx.counts_per_unit,
+                                             ctx.joint_limits.theta_max_deg + BENDING_MARGIN_DEG)
         self._pose_dt = [self.period_s * i for i in range(2 - io.HISTORY, 2)]    # -3P .. +P
         self._window = np.zeros(WINDOW_SHAPE)
         self._bias = np.zeros(io.COUNT_FEATURES)            # bumpless-transfer offset
@@ -293,18 +301,23 @@ class LearnedController:
         return ControllerError(f"{self.name}: {problem}")
 
     def _guard(self, out: np.ndarray, start: FloatArray) -> FloatArray:
-        """The model's counts if finite, a feasible step from ``start`` and inside the limits
-        (soft limits and bending: a learned output past the bending limit is refused, and the
-        runner falls back, rather than clipped by the cycle until it latches FAULT)."""
+        """The model's counts if finite, a feasible step from ``start`` and inside the limits.
+        Past the bending limit by up to ``BENDING_MARGIN_DEG`` they are scaled back to it
+        (counted in ``limited_steps``); further, refused and the runner falls back, rather
+        than clipped by the cycle until it latches FAULT."""
         u = out.astype(float)
         ctx = self._ctx
         # One fused test on the common path; NaN fails every comparison, so it lands below.
         if np.all((np.abs(u - start) <= self._max_step) & (u >= ctx.min_counts)
                   & (u <= ctx.max_counts)):
-            _, bent = self._bending.clip(u, start)
+            limited, bent = self._bending.clip(u, start)
             if bent is None:
                 return u
-            raise self._trip(f"{bent} (bending limit)")
+            _, too_far = self._bending_refused.clip(u, start)
+            if too_far is not None:
+                raise self._trip(f"{too_far} (bending limit + {BENDING_MARGIN_DEG:.0f}° margin)")
+            self.limited_steps += 1
+            return np.array(limited)
         if not np.all(np.isfinite(u)):
             raise self._trip("non-finite output")
         ratio = np.abs(u - start) / self._max_step
@@ -353,4 +366,5 @@ class LearnedController:
             "model": {"validation": meta["validation"], "dataset_sha256": meta["dataset_sha256"],
                       "trained_at": meta.get("trained_at"), "code_version": meta["code_version"]},
             "timing": self.timer.summary(), "guard_trips": self.guard_trips,
+            "limited_steps": self.limited_steps,
         }

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,7 @@ from controllers import learned_io as io
 from controllers.base import ControlContext, ControlInput, ControllerError, HoldReference
 from controllers.kinematics import KINEMATIC_AXES, RobotGeometry, so3_exp
 from controllers.onnx_policy import LearnedController, ModelError, OnnxModel, load_model
+from safety.workspace import BendingLimit
 from tests.unit import onnx_builders as build
 
 # config/sim.toml: sliders and translation 22528 counts/mm, rotation 125.156 counts/deg.
@@ -351,12 +353,23 @@ def test_a_step_shifts_the_target_rows_and_solves_only_the_new_one(tmp_path: Pat
     np.testing.assert_allclose(after[-1, :9], np.concatenate([p, R[:, 0], R[:, 1]]))
 
 
-def test_guard_past_the_bending_limit_but_a_segment_already_there_may_hold(tmp_path: Path) -> None:
+def test_guard_scales_a_small_overshoot_of_the_bending_limit_back_to_it(tmp_path: Path) -> None:
     ctl = controller(tmp_path, offset=[10000.0, 0, 0, 0, 0, 0])          # 140000 -> 150000
-    with pytest.raises(ControllerError, match=r"segment 1 bending 95\.\d° exceeds 90° "
-                                              r"\(bending limit\)"):
-        ctl.step(control_input(at_rest([140000.0, 0, 0, 0, 0, 0])))      # 89° -> 95°
-    assert ctl.guard_trips == 1
+    out = ctl.step(control_input(at_rest([140000.0, 0, 0, 0, 0, 0])))      # 89° -> 95°
+    limit = BendingLimit(CTX.geometry, CTX.counts_per_unit, 90.0)
+    assert math.degrees(limit.bends(out)[0]) == pytest.approx(90.0)
+    assert 140000.0 < out[0] < 150000.0
+    assert (ctl.limited_steps, ctl.guard_trips) == (1, 0)
+    assert ctl.describe()["limited_steps"] == 1
+
+
+def test_guard_refuses_far_past_the_bending_limit_but_a_segment_there_may_hold(
+        tmp_path: Path) -> None:
+    ctl = controller(tmp_path, offset=[19000.0, 0, 0, 0, 0, 0])          # 140000 -> 159000
+    with pytest.raises(ControllerError, match=r"segment 1 bending 101\.\d° exceeds 100° "
+                                              r"\(bending limit \+ 10° margin\)"):
+        ctl.step(control_input(at_rest([140000.0, 0, 0, 0, 0, 0])))      # 89° -> 101°
+    assert (ctl.limited_steps, ctl.guard_trips) == (0, 1)
     holding = controller(tmp_path, offset=[0.0] * 6)
     out = holding.step(control_input(at_rest([150000.0, 0, 0, 0, 0, 0])))  # at 95° already
-    assert out[0] == 150000.0
+    assert out[0] == 150000.0 and holding.limited_steps == 0

@@ -3,16 +3,29 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import signal
 import subprocess
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 from daemon.client import ApiClient, wait_for_daemon
 from safety.pendant import PendantClient
 from tools.lib.toolenv import ROOT
+
+PR_SET_PDEATHSIG = 1            # prctl: the signal this process gets when its parent dies
+
+
+def _terminate_with(parent_pid: int) -> Callable[[], None]:
+    """A ``preexec_fn`` for the tool's private daemon: SIGTERM (its orderly stop) when the
+    tool dies, even by SIGKILL, so a killed tool never leaves a simulation running."""
+    def arm() -> None:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        if os.getppid() != parent_pid:          # the tool died before the prctl took effect
+            os._exit(1)
+    return arm
 
 
 @contextlib.contextmanager
@@ -30,7 +43,8 @@ def daemon_client(socket_path: str | None, sim: bool, timeout: float = 60.0
         # already running on this machine (the tool finds the port in status).
         proc = subprocess.Popen([sys.executable, "-m", "daemon", "--sim", "--api-socket", sock,
                                  "--estop-port", "0"],
-                                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+                                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+                                preexec_fn=_terminate_with(os.getpid()))
         try:
             client = wait_for_daemon(sock, timeout, alive=lambda: proc.poll() is None)
             with client:

@@ -1,0 +1,40 @@
+"""A tool's private ``desectd --sim`` (tools/lib/daemonproc.py) dies with the tool."""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import subprocess
+import sys
+
+from tests.e2e.conftest import ROOT
+
+TOOL = """
+import sys
+from tools.lib.daemonproc import daemon_client
+with daemon_client(None, True) as client:
+    print(client.call("status")["pid"], flush=True)
+    sys.stdin.read()                       # until the test kills this process
+"""
+
+
+def test_a_killed_tool_takes_its_simulated_daemon_with_it() -> None:
+    tool = subprocess.Popen([sys.executable, "-c", TOOL], cwd=ROOT, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        daemon = os.pidfd_open(int(tool.stdout.readline()))   # the daemon is up, answering
+    except BaseException:
+        tool.kill()
+        raise
+    try:
+        assert select.select([daemon], [], [], 0)[0] == []
+        tool.kill()                                       # SIGKILL: the tool cleans up nothing
+        tool.wait(10)
+        # Its orderly stop (disable, close the simulator) ends it; the pidfd turns readable.
+        exited = select.select([daemon], [], [], 30.0)[0]
+        if not exited:
+            signal.pidfd_send_signal(daemon, signal.SIGKILL)
+        assert exited, "the tool's daemon outlived the tool"
+    finally:
+        os.close(daemon)
