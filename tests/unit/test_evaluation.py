@@ -222,6 +222,28 @@ def test_the_report_puts_the_papers_row_beside_ours() -> None:
     assert "| jacobian | tracker |" in text and "0.30" in text and "`abc`" in text
 
 
+def test_the_papers_rmse_as_its_mae_and_std_cells_imply() -> None:
+    # P1 Jacobian: MAE | STD 0.79|0.16, 0.68|0.35, 1.40|0.29 mm; printed RMSE 0.54 mm.
+    p1 = paper.implied_rmse("orientation", "jacobian", ["P1"])
+    assert p1 is not None
+    assert p1[0] == pytest.approx(math.sqrt(0.79**2 + 0.16**2 + 0.68**2 + 0.35**2
+                                            + 1.40**2 + 0.29**2))
+    mean = paper.implied_rmse("orientation", "gru", ["P1", "P2", "P3", "P4"])
+    printed = paper.rmse("orientation", "gru", ["P1", "P2", "P3", "P4"])
+    assert mean is not None and printed is not None
+    assert mean[0] > 3 * printed[0] and mean[1] > 3 * printed[1]     # 0.45 vs 0.14 mm
+    assert paper.implied_rmse("orientation", "gru_hybrid", ["P1"]) is None
+    assert paper.implied_rmse("rectangle", "jacobian")[0] == pytest.approx(2.38, abs=0.01)
+    task = tasks.build("orientation", SPEED, quick=True)
+    run = RunRecord("gru", task, 0, [_record(task.legs[0], [0.1, 0, 0], [0, 0, 0.5])])
+    doc = {"results": [result_entry("gru", "gru", [run])], "machine": "m", "commit": "abc",
+           "command": "tools/evaluate --quick", "created": "now", "source": "sim",
+           "speed_mm_s": SPEED, "quick": True, "sample_hz": 20.0}
+    text = report.render(doc, [task], {}, Path("."))
+    p1 = paper.implied_rmse("orientation", "gru", ["P1"])
+    assert "from its MAE" in text and f"| 0.14 / 0.92 | {p1[0]:.2f} / {p1[1]:.2f} |" in text
+
+
 def test_the_other_tables_table_i_run_now_and_table_iii_read(tmp_path) -> None:
     from tools.lib.evaluation import tables
     res = tables.hysteresis()                                  # the real cyclic test, ~3 s

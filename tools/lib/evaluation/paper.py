@@ -14,6 +14,7 @@ The rows are keyed by controller kind (controller.list ``kind``); kinds without 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -102,3 +103,20 @@ def rmse(task: str, kind: str, points: Sequence[str] = ("",)) -> tuple[float, fl
         return None
     return (sum(r.rmse_pos_mm for r in found) / len(found),
             sum(r.rmse_ori_deg for r in found) / len(found))
+
+
+def implied_rmse(task: str, kind: str, points: Sequence[str] = ("",)
+                 ) -> tuple[float, float] | None:
+    """The RMSE (position mm, orientation °) the row's own "MAE | STD" cells imply,
+    sqrt(Σ_axes MAE² + STD²) (the RMS of each axis's error is at least its MAE), averaged over
+    ``points`` like :func:`rmse`. Task B's printed RMSEs are about a third of this (P1
+    Jacobian: 0.54 mm printed, per-axis MAE 0.79/0.68/1.40 mm), so they cannot be RMSEs of
+    the errors in its MAE columns; this is what our RMSEs are comparable with."""
+    found = [r for r in (row(task, kind, p) for p in points) if r is not None]
+    if not points or len(found) < len(points):
+        return None
+
+    def norm(mae: tuple[float, ...], std: tuple[float, ...]) -> float:
+        return math.sqrt(sum(m * m + s * s for m, s in zip(mae, std)))
+    return (sum(norm(r.mae_pos_mm, r.std_pos_mm) for r in found) / len(found),
+            sum(norm(r.mae_ori_deg, r.std_ori_deg) for r in found) / len(found))

@@ -55,9 +55,11 @@ def _table(entries: list[dict[str, Any]], point: str = "") -> list[str]:
 
 
 def _task_b_summary(entries: list[dict[str, Any]], points: list[str]) -> list[str]:
-    """The paper's task B summary: RMSE averaged over the points, ours beside its."""
-    out = ["| controller | ours, tracker (mm / °) | ours, truth (mm / °) | paper (mm / °) |",
-           "|---|---|---|---|"]
+    """The paper's task B summary: RMSE averaged over the points, ours beside its, printed
+    and as its MAE | STD cells imply (:func:`paper.implied_rmse`)."""
+    out = ["| controller | ours, tracker (mm / °) | ours, truth (mm / °) | paper, printed "
+           "(mm / °) | paper, from its MAE \\| STD (mm / °) |",
+           "|---|---|---|---|---|"]
     for e in entries:
         cells = []
         for src in ("tracker", "truth"):
@@ -67,8 +69,9 @@ def _task_b_summary(entries: list[dict[str, Any]], points: list[str]) -> list[st
                 continue
             cells.append(f"{sum(m['rmse_pos_mm'] for m in ms) / len(ms):.2f} / "
                          f"{sum(m['rmse_ori_deg'] for m in ms) / len(ms):.2f}")
-        ref = paper.rmse(e["task"], e["kind"], points)
-        cells.append("–" if ref is None else f"{ref[0]:.2f} / {ref[1]:.2f}")
+        for ref in (paper.rmse(e["task"], e["kind"], points),
+                    paper.implied_rmse(e["task"], e["kind"], points)):
+            cells.append("–" if ref is None else f"{ref[0]:.2f} / {ref[1]:.2f}")
         out.append(f"| {e['controller']} | " + " | ".join(cells) + " |")
     return out
 
@@ -139,6 +142,9 @@ def _path_tasks(doc: dict[str, Any], tasks: list[Task], by_task: dict[str, list[
                 lines += _table(entries, leg.label) + [""]
             lines += ["### Mean RMSE over the points", ""]
             lines += _task_b_summary(entries, labels) + [""]
+            lines += ["The paper's printed task B RMSEs are about a third of what its own "
+                      "per-axis MAE and STD imply (the RMS of an axis's error is at least its "
+                      "MAE), so the last column, sqrt(Σ MAE² + STD²), is the comparable one.", ""]
         else:
             lines += _table(entries) + [""]
         if task.name in figures:
