@@ -112,6 +112,8 @@ class TwistParams:
     distal_rad_per_rad2: float
     proximal_axes_deg: float             # disk-slot axes of the proximal SCD joints
     distal_axes_deg: float
+    proximal_max_deg: float              # the roll saturates here (slot clearance); 0: never
+    distal_max_deg: float
 
 
 @dataclass(frozen=True)
@@ -271,6 +273,15 @@ def _rot2(v: FloatArray, angle: float) -> FloatArray:
     return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
 
 
+def _saturated(roll: float, max_deg: float) -> float:
+    """``roll`` (rad) for small bends, bounded by ``max_deg`` (tanh): the twist is the play of
+    the disks' slots being taken up, and it runs out (``max_deg`` 0: unbounded)."""
+    if max_deg <= 0.0:
+        return roll
+    bound = math.radians(max_deg)
+    return bound * math.tanh(roll / bound)
+
+
 def _rz(angle: float) -> FloatArray:
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -359,8 +370,8 @@ class Twin:
         tw = P.twist
         a1 = _rot2(th1, -math.radians(tw.proximal_axes_deg))
         a2 = _rot2(th2, -math.radians(tw.distal_axes_deg))
-        tau1 = tw.proximal_rad_per_rad2 * a1[0] * a1[1]
-        tau2 = tw.distal_rad_per_rad2 * a2[0] * a2[1]
+        tau1 = _saturated(tw.proximal_rad_per_rad2 * a1[0] * a1[1], tw.proximal_max_deg)
+        tau2 = _saturated(tw.distal_rad_per_rad2 * a2[0] * a2[1], tw.distal_max_deg)
         th2 = _rot2(th2, tau1)                     # distal disks turned with the proximal end
 
         phi = math.radians(float(drive[0]))

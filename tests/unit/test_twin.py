@@ -1,5 +1,6 @@
 """hal.sim.twin: determinism, home pose, history dependence, the parameter file, and the
-calibration as behaviour (Table I within 15 %, open-loop rectangle within 25 % of the paper)."""
+calibration as behaviour (Table I within 15 %, open-loop rectangle and task B orientation within
+25 % of the paper)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from tools.lib.hysteresisbench import (
     PAPER_RECT_JACOBIAN,
     PAPER_TABLE1,
     nested_rectangle_waypoints,
+    open_loop_orientation,
     open_loop_rectangle,
     table1,
 )
@@ -37,6 +39,11 @@ def random_counts(rng: np.random.Generator, n: int) -> np.ndarray:
     q = np.cumsum(rng.normal(0.0, 1.0, (n, 6)) * [0.04, 0.04, 0.04, 0.04, 0.05, 0.5], axis=0)
     q[:, :4] = np.clip(q[:, :4], -1.0, 1.0)
     return joints_to_counts(q, RobotGeometry(), CPU)
+
+
+def rotate2(v: list[float], angle: float) -> list[float]:
+    c, s = math.cos(angle), math.sin(angle)
+    return [c * v[0] - s * v[1], s * v[0] + c * v[1]]
 
 
 def run(twin: Twin, counts: np.ndarray, load_g: float = 0.0) -> np.ndarray:
@@ -124,6 +131,25 @@ def test_coupling_reduces_the_tip_tilt_by_c() -> None:
     assert tilt == pytest.approx(theta * (1.0 - c), rel=1e-9)
 
 
+def test_the_distal_twist_rolls_the_tool_as_k_theta_a_theta_b_bounded_by_its_maximum() -> None:
+    k, bound = 2.0, 10.5
+    twin = Twin(ideal_params().replace(twist={"distal_rad_per_rad2": k,
+                                              "distal_max_deg": bound}), seed=0)
+    geom = RobotGeometry()
+    rolls = []
+    for bend in np.radians([2.0, 20.0, 45.0, 85.0]):
+        a = b = bend / math.sqrt(2.0)                  # along the diagonal of the slot axes
+        joints = np.array([0.0, 0.0, *rotate2([a, b], math.radians(45.0)), 0.0, 0.0])
+        counts = joints_to_counts(joints, geom, CPU)
+        _, quat = twin.step(counts, 0.2)
+        _, R_n = fk(counts_to_joints(counts, geom, CPU), geom)
+        rolls.append(math.degrees(np.linalg.norm(so3_log(R_n.T @ quaternion_to_matrix(quat)))))
+    assert rolls[0] == pytest.approx(math.degrees(k * math.radians(1.0) * math.radians(1.0)
+                                                  * 2.0), rel=1e-3)   # small: k θa θb
+    assert rolls == sorted(rolls) and rolls[-1] < bound                # grows, never past it
+    assert rolls[-1] == pytest.approx(bound, rel=1e-3)                 # and saturates there
+
+
 def test_params_file_rejects_unknown_and_missing_keys(tmp_path: Path) -> None:
     text = DEFAULT_PARAMS_PATH.read_text()
     bad = tmp_path / "bad.toml"
@@ -187,6 +213,15 @@ def test_open_loop_rectangle_within_25_percent_of_the_paper_jacobian() -> None:
     assert res["rect_ik_not_converged"] == 0
     assert abs(res["rect_pos_rmse_mm"] - PAPER_RECT_JACOBIAN[0]) <= 0.25 * PAPER_RECT_JACOBIAN[0]
     assert abs(res["rect_ori_rmse_deg"] - PAPER_RECT_JACOBIAN[1]) <= 0.25 * PAPER_RECT_JACOBIAN[1]
+
+
+def test_open_loop_task_b_orientation_within_25_percent_of_the_papers_implied_jacobian() -> None:
+    res = open_loop_orientation(PARAMS, seed=0)
+    assert res["task_b_ik_not_converged"] == 0 and res["task_b_samples"] == 48
+    assert abs(res["task_b_ori_rmse_deg_rel_dev"]) <= 0.25
+    # Position is not calibrated here (docs/twin.md): it stays within a factor of two.
+    paper_pos = res["task_b_pos_rmse_mm_paper"]
+    assert paper_pos < res["task_b_pos_rmse_mm"] < 2 * paper_pos
 
 
 def test_rectangle_path_is_the_papers() -> None:

@@ -1,4 +1,5 @@
-"""Bench experiments on the twin: the paper's Table I cyclic test and the open-loop rectangle.
+"""Bench experiments on the twin: the paper's Table I cyclic test and open-loop nominal IK on
+the nested rectangle and at task B's poses.
 
 Table I (paper, "Hysteresis Analysis"): drift, normalised hysteresis area and stroke "under
 repeated cyclic loading" at 0/50/100 g. The paper names the metrics but gives no formulas or
@@ -24,6 +25,10 @@ concentric rectangles in the X-Z plane, each lap enlarged by 5 mm on every side,
 40 mm (X) x 30 mm (Z), orientation held at home (tool along +Y), sampled at 5 Hz. Open-loop
 "Jacobian" control: per sample, ``controllers.kinematics.ik`` on the nominal model (warm-started
 from the previous solution) -> counts -> twin; RMSE against the tracked pose.
+
+Task B (paper, orientation at a fixed tip point): the same open-loop IK at each of P1-P4 with
+the 12 orientations of the 30° cone (tools/lib/evaluation/tasks.py), each held 1 s, scored at
+rest against the RMSE the paper's Jacobian MAE | STD cells imply.
 """
 
 from __future__ import annotations
@@ -178,42 +183,68 @@ def sample_path(waypoints: FloatArray, speed_mm_s: float, rate_hz: float) -> Flo
     return out
 
 
+def _open_loop(twin: Twin, targets: list[tuple[FloatArray, FloatArray]], dt: float,
+               steps_per_target: int = 1) -> tuple[FloatArray, FloatArray, int]:
+    """Nominal-model IK per target (warm-started from the previous solution) -> rounded counts
+    -> the twin, stepped ``steps_per_target`` times by ``dt``; position (mm) and geodesic
+    orientation (deg) error against the tracked pose after the last step, IK failures."""
+    geom, cpu = twin.nominal, twin.counts_per_unit
+    q = np.zeros(6)
+    pos_err = np.empty(len(targets))
+    ori_err = np.empty(len(targets))
+    ik_failed = 0
+    for i, (p_d, R_d) in enumerate(targets):
+        q, info = ik(p_d, R_d, q, geom)
+        ik_failed += not info.converged
+        counts = np.rint(joints_to_counts(q, geom, cpu))
+        for _ in range(steps_per_target):
+            p, quat = twin.step(counts, dt)
+        pos_err[i] = float(np.linalg.norm(p_d - p))
+        ori_err[i] = float(np.linalg.norm(so3_log(R_d.T @ quaternion_to_matrix(quat))))
+    return pos_err, np.degrees(ori_err), ik_failed
+
+
+def _scored(prefix: str, pos_err: FloatArray, ori_deg: FloatArray, ik_failed: int,
+            paper: tuple[float, float]) -> dict[str, Any]:
+    pos_rmse = float(np.sqrt(np.mean(pos_err ** 2)))
+    ori_rmse = float(np.sqrt(np.mean(ori_deg ** 2)))
+    return {
+        f"{prefix}_pos_rmse_mm": pos_rmse,
+        f"{prefix}_pos_rmse_mm_paper": paper[0],
+        f"{prefix}_pos_rmse_mm_rel_dev": (pos_rmse - paper[0]) / paper[0],
+        f"{prefix}_ori_rmse_deg": ori_rmse,
+        f"{prefix}_ori_rmse_deg_paper": paper[1],
+        f"{prefix}_ori_rmse_deg_rel_dev": (ori_rmse - paper[1]) / paper[1],
+        f"{prefix}_pos_max_mm": float(pos_err.max()),
+        f"{prefix}_ori_max_deg": float(ori_deg.max()),
+        f"{prefix}_samples": int(len(pos_err)),
+        f"{prefix}_ik_not_converged": int(ik_failed),
+    }
+
+
 def open_loop_rectangle(params: TwinParams, *, seed: int = 0, speed_mm_s: float = 2.0,
                         rate_hz: float = 5.0, nominal: RobotGeometry | None = None
                         ) -> dict[str, Any]:
     """Open-loop nominal-model IK along the nested rectangle, commanded to the twin (load 0)."""
-    twin = Twin(params, seed, nominal)
-    geom = twin.nominal
-    cpu = twin.counts_per_unit
-    targets = sample_path(nested_rectangle_waypoints(), speed_mm_s, rate_hz)
-    R_d = np.eye(3)
-    q = np.zeros(6)
-    dt = 1.0 / rate_hz
-    pos_err = np.empty(len(targets))
-    ori_err = np.empty(len(targets))
-    ik_failed = 0
-    for i, p_d in enumerate(targets):
-        q, info = ik(p_d, R_d, q, geom)
-        ik_failed += not info.converged
-        counts = np.rint(joints_to_counts(q, geom, cpu))
-        p, quat = twin.step(counts, dt)
-        pos_err[i] = float(np.linalg.norm(p_d - p))
-        ori_err[i] = float(np.linalg.norm(so3_log(R_d.T @ quaternion_to_matrix(quat))))
-    ori_deg = np.degrees(ori_err)
-    pos_rmse = float(np.sqrt(np.mean(pos_err ** 2)))
-    ori_rmse = float(np.sqrt(np.mean(ori_deg ** 2)))
-    return {
-        "rect_pos_rmse_mm": pos_rmse,
-        "rect_pos_rmse_mm_paper": PAPER_RECT_JACOBIAN[0],
-        "rect_pos_rmse_mm_rel_dev": (pos_rmse - PAPER_RECT_JACOBIAN[0]) / PAPER_RECT_JACOBIAN[0],
-        "rect_ori_rmse_deg": ori_rmse,
-        "rect_ori_rmse_deg_paper": PAPER_RECT_JACOBIAN[1],
-        "rect_ori_rmse_deg_rel_dev": (ori_rmse - PAPER_RECT_JACOBIAN[1]) / PAPER_RECT_JACOBIAN[1],
-        "rect_pos_max_mm": float(pos_err.max()),
-        "rect_ori_max_deg": float(ori_deg.max()),
-        "rect_samples": int(len(targets)),
-        "rect_ik_not_converged": int(ik_failed),
-    }
+    targets = [(p, np.eye(3)) for p in sample_path(nested_rectangle_waypoints(), speed_mm_s,
+                                                   rate_hz)]
+    errors = _open_loop(Twin(params, seed, nominal), targets, 1.0 / rate_hz)
+    return _scored("rect", *errors, PAPER_RECT_JACOBIAN)
+
+
+def open_loop_orientation(params: TwinParams, *, seed: int = 0, settle_s: float = 1.0,
+                          rate_hz: float = 5.0) -> dict[str, Any]:
+    """Open-loop nominal-model IK at task B's 48 poses (P1-P4, the 12 cone orientations each),
+    each held ``settle_s`` before it is scored, against what the paper's own MAE | STD cells
+    imply for its Jacobian (its printed task B RMSEs are a third of that: docs/evaluate.md)."""
+    from tools.lib.evaluation import paper, tasks      # tasks imports this module
+    targets = [(np.array(p), R) for p in tasks.TASK_B_POINTS.values()
+               for R in tasks.cone_rotations()]
+    implied = paper.implied_rmse("orientation", "jacobian", list(tasks.TASK_B_POINTS))
+    assert implied is not None
+    errors = _open_loop(Twin(params, seed), targets, 1.0 / rate_hz,
+                        max(1, round(settle_s * rate_hz)))
+    return _scored("task_b", *errors, implied)
 
 
 # --------------------------------------------------------------------------------------------
@@ -235,15 +266,16 @@ def format_table1(res: dict[str, float], loads: tuple[int, ...] = (0, 50, 100)) 
     return "\n".join(lines)
 
 
-def format_rectangle(res: dict[str, Any]) -> str:
+def format_open_loop(res: dict[str, Any], prefix: str, title: str) -> str:
     return "\n".join([
-        "Nested rectangle, open-loop nominal IK -> twin (paper: Jacobian)",
-        f"  position RMSE    {res['rect_pos_rmse_mm']:6.2f} mm   "
-        f"paper {res['rect_pos_rmse_mm_paper']:.2f}"
-        f"   dev {100 * res['rect_pos_rmse_mm_rel_dev']:+.1f}%",
-        f"  orientation RMSE {res['rect_ori_rmse_deg']:6.2f} deg  "
-        f"paper {res['rect_ori_rmse_deg_paper']:.2f}"
-        f"   dev {100 * res['rect_ori_rmse_deg_rel_dev']:+.1f}%",
-        f"  max {res['rect_pos_max_mm']:.2f} mm / {res['rect_ori_max_deg']:.2f} deg over "
-        f"{res['rect_samples']} samples; IK not converged: {res['rect_ik_not_converged']}",
+        title,
+        f"  position RMSE    {res[prefix + '_pos_rmse_mm']:6.2f} mm   "
+        f"paper {res[prefix + '_pos_rmse_mm_paper']:.2f}"
+        f"   dev {100 * res[prefix + '_pos_rmse_mm_rel_dev']:+.1f}%",
+        f"  orientation RMSE {res[prefix + '_ori_rmse_deg']:6.2f} deg  "
+        f"paper {res[prefix + '_ori_rmse_deg_paper']:.2f}"
+        f"   dev {100 * res[prefix + '_ori_rmse_deg_rel_dev']:+.1f}%",
+        f"  max {res[prefix + '_pos_max_mm']:.2f} mm / {res[prefix + '_ori_max_deg']:.2f} deg "
+        f"over {res[prefix + '_samples']} samples; IK not converged: "
+        f"{res[prefix + '_ik_not_converged']}",
     ])
