@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -101,6 +102,24 @@ class Recorder:
         return dataset.save(path, arrays, meta)
 
 
+class FaultBudget:
+    """At most ``max_faults`` recoveries in any ``window_s``: an occasional fault on a busy
+    machine is reset and the run goes on, but a machine that cannot keep the simulation in
+    real time at all would fill the dataset with gaps; then the acquisition stops."""
+
+    def __init__(self, max_faults: int = 3, window_s: float = 300.0) -> None:
+        self.max_faults = max_faults
+        self.window_s = window_s
+        self._times: deque[float] = deque()
+
+    def exceeded(self, t: float) -> bool:
+        """Count a fault at time ``t`` (s); True when the window now holds too many."""
+        self._times.append(t)
+        while self._times[0] < t - self.window_s:
+            self._times.popleft()
+        return len(self._times) > self.max_faults
+
+
 def run_acquisition(client: ApiClient, motion_client: ApiClient, out: Path, *, duration_s: float,
                     rate_hz: float, seed: int, checkpoint_s: float = 60.0,
                     progress: Callable[[int], None] | None = None,
@@ -109,8 +128,9 @@ def run_acquisition(client: ApiClient, motion_client: ApiClient, out: Path, *, d
 
     ``recover`` (sim only): called when the robot leaves ENABLED (a fault on a busy machine);
     it must bring it back to ENABLED. The sample before the gap is marked unusable, so no
-    training window spans it, and the faults are counted in the metadata. Without it, the
-    first fault ends the acquisition (on hardware the operator decides).
+    training window spans it, and the faults are counted in the metadata; more than
+    :class:`FaultBudget` allows end the acquisition. Without it, the first fault ends the
+    acquisition (on hardware the operator decides).
     """
     status = client.call("status")
     if status["state"] != "ENABLED":
@@ -135,6 +155,7 @@ def run_acquisition(client: ApiClient, motion_client: ApiClient, out: Path, *, d
     next_t = time.monotonic()
     last_save = next_t
     meta["recoveries"] = []
+    budget = FaultBudget()
     try:
         while len(rec) < int(round(duration_s * rate_hz)) and not failure:
             next_t += period
@@ -149,6 +170,11 @@ def run_acquisition(client: ApiClient, motion_client: ApiClient, out: Path, *, d
                 meta["recoveries"].append({"sample": len(rec), "cause": why})
                 if len(rec):
                     rec.rows["usable"][-1] = False
+                if budget.exceeded(time.monotonic()):
+                    failure.append(f"{budget.max_faults + 1} faults within "
+                                   f"{budget.window_s:.0f} s: this machine cannot run the "
+                                   f"simulation in real time now (last: {why})")
+                    break
                 if not _recovered(recover):
                     failure.append(why)
                     break
