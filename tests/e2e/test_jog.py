@@ -124,7 +124,8 @@ def test_tools_jog_sim_runs_in_a_terminal_and_quits() -> None:
     seen = b""
     try:
         deadline = time.monotonic() + 90
-        while b"ESTOP" not in seen:
+        # The screen arrives in pieces: wait for all of it, not only the first marker.
+        while not all(mark in seen for mark in (b"ESTOP", b"prox_0", b"q quit")):
             assert proc.poll() is None, seen.decode(errors="replace")[-2000:]
             assert time.monotonic() < deadline, seen.decode(errors="replace")[-2000:]
             if select.select([main], [], [], 0.5)[0]:
