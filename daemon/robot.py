@@ -240,7 +240,7 @@ class Robot:
         with self._lock:
             if self.state in (RobotState.ESTOP, RobotState.FAULT):
                 raise CommandError(f"cannot enable in {self.state.value}: reset first "
-                                   f"({self._cause_text()})")
+                                   f"({self.cause_text()})")
             if self.state in (RobotState.ENABLED, RobotState.ENABLING):
                 return
             self._set_state(RobotState.ENABLING)
@@ -439,9 +439,10 @@ class Robot:
             self.state = state
             self._on_change()
             if state in (RobotState.FAULT, RobotState.ESTOP):
-                self._on_latch(f"{state.value}: {self._cause_text()}")
+                self._on_latch(f"{state.value}: {self.cause_text()}")
 
-    def _cause_text(self) -> str:
+    def cause_text(self) -> str:
+        """The latest recorded faults, for messages."""
         return "; ".join(f.message for f in self.faults[-3:]) or "no recorded cause"
 
     def arm_rx(self) -> None:

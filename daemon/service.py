@@ -35,7 +35,7 @@ from daemon.telemetry_sources import (CycleSources, models_metadata, recording_m
                                       start_telemetry)
 from daemon.control import ControllerRunner
 from daemon.controllers import FEEDBACK_KINDS, builtin_controllers, load_models_dir
-from daemon.motion_api import MotionApi
+from daemon.motion_api import ERR_MOTION, MotionApi
 from daemon.cycle import BusSyncClock, CycleThread
 from daemon.notify import SystemdNotifier
 from daemon.robot import CommandError, Robot, RobotState
@@ -609,6 +609,9 @@ class Daemon:
             timeout = abs(counts) / (ax.max_velocity * ax.counts_per_unit) + 2.0
             if not await self._wait(lambda: not robot.axis_moving(name), timeout):
                 raise app_error(ERR_TIMEOUT, f"{name} did not reach {result['to_counts']}")
+            if robot.state is not RobotState.ENABLED:        # it stopped, but was stopped
+                raise app_error(ERR_MOTION, f"jog of {name} ended: the robot is "
+                                            f"{robot.state.value} ({robot.cause_text()})")
         return result
 
     def _axis_name(self, axis: str | int) -> str:

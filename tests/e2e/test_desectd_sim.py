@@ -6,10 +6,11 @@ import json
 import socket
 import subprocess
 import sys
+import threading
 
 import pytest
 
-from daemon.client import ApiError
+from daemon.client import ApiClient, ApiError
 from tests.e2e.conftest import ROOT, arm, log_events, sim_config, start_daemon
 
 
@@ -87,6 +88,33 @@ def test_bad_requests_get_errors_and_change_nothing(daemon_sim) -> None:
         daemon_sim.call("sim.fault", {"kind": "meteor"})
     assert err.value.code == -32602
     assert daemon_sim.call("status")["state"] == before      # the other client is unaffected
+
+
+def test_a_waited_jog_cut_short_by_a_fault_answers_with_the_fault(daemon_sim) -> None:
+    arm(daemon_sim)
+    daemon_sim.call("reset")
+    daemon_sim.call("enable")
+    outcome: dict = {}
+
+    def jog() -> None:
+        with ApiClient(daemon_sim.socket) as other:
+            try:
+                outcome["result"] = other.call("jog", {"axis": "translation", "counts": 600000,
+                                                       "wait": True}, timeout=60.0)
+            except ApiError as exc:
+                outcome["error"] = exc
+    mover = threading.Thread(target=jog)
+    mover.start()
+    for _ in range(5000):                             # until the slider is under way
+        axis = daemon_sim.call("status")["axes"][5]
+        if abs(axis["position_counts"]) > 20000:
+            break
+    daemon_sim.call("sim.fault", {"kind": "drive_fault", "node": 6})
+    mover.join(60.0)
+    assert "error" in outcome, outcome                # not "done" halfway
+    assert outcome["error"].code == -32006
+    assert "jog of translation ended: the robot is FAULT" in str(outcome["error"])
+    assert "node 6" in str(outcome["error"])
 
 
 def test_drive_fault_through_the_api(daemon_sim) -> None:

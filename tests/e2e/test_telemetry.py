@@ -22,13 +22,14 @@ def test_every_cycle_that_ran_is_recorded_with_poses_and_metadata(workdir) -> No
         d.call("enable")
         d.call("move_to", {"pose": {"position": [2.0, 8.0, 1.0], "quaternion": [1, 0, 0, 0]},
                            "duration_s": 2.5})
+        ran = d.call("status")["loop"]["cycles"]              # cycles the loop ran so far
     finally:
         assert d.stop() == 0
     with open(tel["recording"], "rb") as f:
         reader = make_reader(f)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         msgs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[CYCLE_TOPIC])]
-    assert len(msgs) > 500
+    assert len(msgs) >= ran > 0                               # each of them is in the file
     assert [m["seq"] for m in msgs] == list(range(1, len(msgs) + 1))   # the recorder lost none
     assert all(b["cycle"] > a["cycle"] for a, b in zip(msgs, msgs[1:]))
     moving = [m for m in msgs if m["motion"] == "move_to"]
