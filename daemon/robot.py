@@ -212,7 +212,7 @@ class Robot:
         self.fault_info: dict[int, dict[str, Any]] = {}   # node → what 0x1001/0x603F said
         for axis in self.axes:
             axis.drive.on_tpdo = self._tpdo_arrived
-        self._expected: dict[int, int] = {}
+        self._awaited: dict[int, int] = {}      # node -> TPDO count that is fresh
         by_name = {a.cfg.name: a for a in self.axes}
         self._kinematic = [by_name[n] for n in KINEMATIC_AXES if n in by_name]
         self._bending = BendingLimit(
@@ -447,14 +447,19 @@ class Robot:
 
     def arm_rx(self) -> None:
         """Called at each SYNC: from now on wait for one fresh TPDO per axis."""
-        self._expected = {a.drive.node_id: a.drive.tpdo_count + 1 for a in self.axes}
         self._rx_event.clear()
+        self._awaited = {a.drive.node_id: a.drive.tpdo_count + 1 for a in self.axes}
 
     def _tpdo_arrived(self, drive: DriveAxis) -> None:
-        """Notifier thread: signal the cycle once every axis has reported for this SYNC."""
-        expected = self._expected
-        if expected and all(a.drive.tpdo_count >= expected[a.drive.node_id] for a in self.axes):
-            self._rx_event.set()
+        """Notifier thread: signal the cycle once every axis has reported for this SYNC.
+        Each fresh TPDO takes its node off the awaited ones (dict operations are atomic
+        under the GIL); the last one sets the event."""
+        awaited = self._awaited
+        fresh = awaited.get(drive.node_id)
+        if fresh is not None and drive.tpdo_count >= fresh:
+            awaited.pop(drive.node_id, None)
+            if not awaited:
+                self._rx_event.set()
 
     # ----------------------------------------------------------------------- the cycle
     def cycle(self, tick: Tick) -> None:

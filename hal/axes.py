@@ -115,8 +115,11 @@ class DriveAxis:
         self.last_emcy = record
 
     def _tpdo(self, pdo: Any) -> None:
-        self.statusword = self._sw_var.raw
-        self.position = self._pos_var.raw - self.zero_offset
+        # Decoded from the mapped bytes: canopen's ``Variable.raw`` getter formats a debug
+        # message on every read, 14 per cycle here (~5 % of the daemon's CPU on a slow host).
+        sw, pos = self._sw_var, self._pos_var
+        self.statusword = sw.od.decode_raw(sw.data)
+        self.position = pos.od.decode_raw(pos.data) - self.zero_offset
         self.tpdo_count += 1
         if self.on_tpdo is not None:
             self.on_tpdo(self)
