@@ -232,6 +232,9 @@ TAKEOVER_STEPS = 2
 #: saturates the Jacobian controller at the same limit (a pose at the edge of the reach costs
 #: accuracy there, not the run); further past it the model is wrong here: refused.
 BENDING_MARGIN_DEG = 10.0
+#: Scaled back to this far inside the limit, so that rounding to counts and the cycle's
+#: interpolation never land a hair past it (the cycle's own bending check would count that).
+BENDING_INSET_DEG = 0.05
 
 
 class LearnedController:
@@ -259,7 +262,7 @@ class LearnedController:
         self._max_step_fraction = max_step_fraction
         self._max_step = max_step_fraction * ctx.max_counts_per_s * self.period_s
         self._bending = BendingLimit(ctx.geometry, ctx.counts_per_unit,
-                                     ctx.joint_limits.theta_max_deg)
+                                     ctx.joint_limits.theta_max_deg - BENDING_INSET_DEG)
         self._bending_refused = BendingLimit(ctx.geometry, ctx.counts_per_unit,
                                              ctx.joint_limits.theta_max_deg + BENDING_MARGIN_DEG)
         self._pose_dt = [self.period_s * i for i in range(2 - io.HISTORY, 2)]    # -3P .. +P

@@ -357,7 +357,8 @@ def test_guard_scales_a_small_overshoot_of_the_bending_limit_back_to_it(tmp_path
     ctl = controller(tmp_path, offset=[10000.0, 0, 0, 0, 0, 0])          # 140000 -> 150000
     out = ctl.step(control_input(at_rest([140000.0, 0, 0, 0, 0, 0])))      # 89° -> 95°
     limit = BendingLimit(CTX.geometry, CTX.counts_per_unit, 90.0)
-    assert math.degrees(limit.bends(out)[0]) == pytest.approx(90.0)
+    assert 89.9 < math.degrees(limit.bends(out)[0]) < 90.0             # just inside it
+    assert limit.clip(np.rint(out))[1] is None                          # also as counts
     assert 140000.0 < out[0] < 150000.0
     assert (ctl.limited_steps, ctl.guard_trips) == (1, 0)
     assert ctl.describe()["limited_steps"] == 1
