@@ -24,14 +24,17 @@ time, so that pose is what was being commanded then). Safety of the loop:
   target only that far, and the daemon's redundancy check catches the disagreement;
 * the filter gain is a fraction per sample (< 1), and the offset moves at most
   ``max_rate_mm_s`` / ``max_rate_deg_s``: a correction never asks the feed-forward for a step
-  its velocity limits cannot follow.
+  its velocity limits cannot follow;
+* while the feed-forward reports its last command held at a limit (``saturated``, e.g. a
+  learned model scaled back to the bending limit), the offset may shrink but not grow: the
+  error it cannot remove is not wound up, to be unwound slowly once the pose is reachable.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -63,12 +66,14 @@ class TrackerFeedback:
                  gain: float = 0.3,
                  max_offset_mm: float = 5.0, max_offset_deg: float = 10.0,
                  max_age_s: float = 0.1, max_rate_mm_s: float = 2.0,
-                 max_rate_deg_s: float = 4.0, error: str = "model") -> None:
+                 max_rate_deg_s: float = 4.0, error: str = "model",
+                 saturated: Callable[[], bool] | None = None) -> None:
         if not 0.0 < gain < 1.0:
             raise ValueError(f"gain must be in (0, 1), got {gain}")
         if error not in ("model", "tracking"):
             raise ValueError(f"error must be 'model' or 'tracking', got {error!r}")
         self.error = error
+        self._saturated = saturated
         self.inner, self.ctx, self.kind, self.name = inner, ctx, kind, name
         self.period_s = inner.period_s
         self.gain, self.max_age_s = gain, max_age_s
@@ -78,6 +83,7 @@ class TrackerFeedback:
         self._last_sample_t: float | None = None
         self.updates = 0
         self.skipped = 0
+        self.held_saturated = 0          # updates that would have grown a saturated offset
 
     def reset(self, inp: ControlInput) -> None:
         """The offset is kept: it is the model's error near the present pose, which a new
@@ -118,10 +124,15 @@ class TrackerFeedback:
             raise ControllerError("non-finite tracker error")
         g = self.gain
         dt = max(since, 0.0)
-        self.dp = _clamp(self.dp + _clamp(g * step_p, self.max_rate_mm_s * dt),
-                         self.max_offset_mm)
-        self.dw = _clamp(self.dw + _clamp(g * step_w, self.max_rate_rad_s * dt),
-                         self.max_offset_rad)
+        dp = _clamp(self.dp + _clamp(g * step_p, self.max_rate_mm_s * dt), self.max_offset_mm)
+        dw = _clamp(self.dw + _clamp(g * step_w, self.max_rate_rad_s * dt), self.max_offset_rad)
+        if self._saturated is not None and self._saturated():       # anti-windup
+            grows_p = np.linalg.norm(dp) > np.linalg.norm(self.dp)
+            grows_w = np.linalg.norm(dw) > np.linalg.norm(self.dw)
+            self.held_saturated += int(grows_p or grows_w)
+            dp = self.dp if grows_p else dp
+            dw = self.dw if grows_w else dw
+        self.dp, self.dw = dp, dw
         self.updates += 1
 
     def describe(self) -> dict[str, Any]:
@@ -129,7 +140,8 @@ class TrackerFeedback:
                 "feedforward": self.inner.name, "gain": self.gain, "error": self.error,
                 "offset_mm": [round(float(v), 4) for v in self.dp],
                 "offset_deg": [round(math.degrees(float(v)), 4) for v in self.dw],
-                "tracker_updates": self.updates, "tracker_skipped": self.skipped}
+                "tracker_updates": self.updates, "tracker_skipped": self.skipped,
+                "tracker_held_saturated": self.held_saturated}
 
 
 def _clamp(v: FloatArray, limit: float) -> FloatArray:

@@ -258,6 +258,7 @@ class LearnedController:
         self.timer = StepTimer()
         self.guard_trips = 0
         self.limited_steps = 0          # outputs scaled back to the bending limit
+        self.last_step_limited = False  # the last output was (for a feedback's anti-windup)
         self._ctx = ctx
         self._max_step_fraction = max_step_fraction
         self._max_step = max_step_fraction * ctx.max_counts_per_s * self.period_s
@@ -310,6 +311,7 @@ class LearnedController:
         than clipped by the cycle until it latches FAULT."""
         u = out.astype(float)
         ctx = self._ctx
+        self.last_step_limited = False
         # One fused test on the common path; NaN fails every comparison, so it lands below.
         if np.all((np.abs(u - start) <= self._max_step) & (u >= ctx.min_counts)
                   & (u <= ctx.max_counts)):
@@ -320,6 +322,7 @@ class LearnedController:
             if too_far is not None:
                 raise self._trip(f"{too_far} (bending limit + {BENDING_MARGIN_DEG:.0f}° margin)")
             self.limited_steps += 1
+            self.last_step_limited = True
             return np.array(limited)
         if not np.all(np.isfinite(u)):
             raise self._trip("non-finite output")

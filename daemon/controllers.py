@@ -9,6 +9,7 @@ brings two: ``NAME`` (the learned controller alone, kind fnn/lstm/gru) and ``NAM
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 import structlog
 
@@ -26,11 +27,13 @@ FEEDBACK_KINDS = {"jacobian_cl", "hybrid"}
 
 
 def _with_feedback(inner: Controller, ctx: ControlContext, kind: str, name: str,
-                   cfg: ControllersConfig) -> TrackerFeedback:
+                   cfg: ControllersConfig,
+                   saturated: Callable[[], bool] | None = None) -> TrackerFeedback:
     return TrackerFeedback(inner, ctx, kind=kind, name=name, gain=cfg.feedback_gain,
                            max_offset_mm=cfg.feedback_max_offset_mm,
                            max_offset_deg=cfg.feedback_max_offset_deg,
-                           error="model" if kind == "jacobian_cl" else "tracking")
+                           error="model" if kind == "jacobian_cl" else "tracking",
+                           saturated=saturated)
 
 
 def builtin_controllers(ctx: ControlContext, cfg: ControllersConfig) -> list[Controller]:
@@ -52,8 +55,9 @@ def load_learned(runner: ControllerRunner, ctx: ControlContext, path: Path,
         if taken in runner.controllers:
             raise ValueError(f"a controller named {taken!r} is already loaded")
     learned = LearnedController(model, ctx, name=name)
-    hybrid = _with_feedback(LearnedController(model, ctx, name=name), ctx, "hybrid",
-                            f"{name}_hybrid", runner.cfg)
+    feedforward = LearnedController(model, ctx, name=name)
+    hybrid = _with_feedback(feedforward, ctx, "hybrid", f"{name}_hybrid", runner.cfg,
+                            saturated=lambda: feedforward.last_step_limited)
     runner.add(learned)
     runner.add(hybrid)
     log.info("controller.loaded", name=name, kind=model.kind, path=str(path), sha256=model.sha256)

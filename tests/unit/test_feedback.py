@@ -123,3 +123,25 @@ def test_a_learned_feedforward_on_target_is_left_alone_and_a_tracking_error_inte
     assert behind.asked[-1][0] == pytest.approx(2.0, abs=1e-9)             # up to the clamp
     with pytest.raises(ValueError, match="error"):
         TrackerFeedback(Recording(), CTX, kind="hybrid", name="h", error="both")
+
+
+def test_while_the_feedforward_is_saturated_the_offset_may_shrink_but_not_grow() -> None:
+    """Anti-windup: an error the feed-forward cannot remove (held at the bending limit) is
+    not integrated, so nothing is left to unwind once the pose is reachable again."""
+    at_limit = {"now": False}
+    inner = Recording()
+    fb = TrackerFeedback(inner, CTX, kind="hybrid", name="h", gain=0.5, error="tracking",
+                         saturated=lambda: at_limit["now"], **FAST)
+    short = REF.position + [-0.4, 0, 0]                       # 0.4 mm short in X
+    fb.step(_inp(1.0, short))
+    assert fb.dp[0] == pytest.approx(0.2, abs=1e-9)           # integrates while reachable
+    at_limit["now"] = True
+    for k in range(5):
+        fb.step(_inp(1.1 + 0.1 * k, short))
+    assert fb.dp[0] == pytest.approx(0.2, abs=1e-9)           # held: would only grow
+    assert fb.held_saturated == 5 and fb.describe()["tracker_held_saturated"] == 5
+    fb.step(_inp(2.0, REF.position + [0.2, 0, 0]))            # overshooting: it may shrink
+    assert fb.dp[0] == pytest.approx(0.1, abs=1e-9)
+    at_limit["now"] = False
+    fb.step(_inp(2.1, short))
+    assert fb.dp[0] == pytest.approx(0.3, abs=1e-9)           # free again

@@ -4,6 +4,7 @@ built in the test with onnx.helper (tests/unit/onnx_builders.py)."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -361,7 +362,9 @@ def test_guard_scales_a_small_overshoot_of_the_bending_limit_back_to_it(tmp_path
     assert limit.clip(np.rint(out))[1] is None                          # also as counts
     assert 140000.0 < out[0] < 150000.0
     assert (ctl.limited_steps, ctl.guard_trips) == (1, 0)
-    assert ctl.describe()["limited_steps"] == 1
+    assert ctl.describe()["limited_steps"] == 1 and ctl.last_step_limited
+    ctl.step(control_input(at_rest([100000.0, 0, 0, 0, 0, 0])))          # 64° -> 70°: free
+    assert not ctl.last_step_limited and ctl.limited_steps == 1
 
 
 def test_guard_refuses_far_past_the_bending_limit_but_a_segment_there_may_hold(
@@ -374,3 +377,29 @@ def test_guard_refuses_far_past_the_bending_limit_but_a_segment_there_may_hold(
     holding = controller(tmp_path, offset=[0.0] * 6)
     out = holding.step(control_input(at_rest([150000.0, 0, 0, 0, 0, 0])))  # at 95° already
     assert out[0] == 150000.0 and holding.limited_steps == 0
+
+
+def test_a_loaded_models_hybrid_holds_its_offset_while_the_model_is_at_the_bending_limit(
+        tmp_path: Path) -> None:
+    from daemon.config import load_config
+    from daemon.controllers import load_learned
+
+    class Runner:                                  # what load_learned needs of the runner
+        cfg = load_config(Path(__file__).resolve().parents[2] / "config" / "sim.toml").controllers
+
+        def __init__(self) -> None:
+            self.controllers: dict[str, Any] = {}
+
+        def add(self, c: Any) -> None:
+            self.controllers[c.name] = c
+    runner = Runner()
+    path = save(tmp_path, build.hold_model(build.metadata(CTX), offset=[10000.0, 0, 0, 0, 0, 0]))
+    _, name = load_learned(runner, CTX, path)      # 140000 -> 150000: 95°, scaled back
+    hybrid = runner.controllers[name]
+    history = at_rest([140000.0, 0, 0, 0, 0, 0])
+    for k in range(4):                             # the tip seen 1 mm off, every sample fresh
+        inp = dataclasses.replace(control_input(history, t=10.0 + k * PERIOD),
+                                  tracker_position=np.array([1.0, 0.0, 0.0]),
+                                  tracker_rotation=np.eye(3), tracker_age_s=0.01)
+        hybrid.step(inp)
+    assert hybrid.updates == 4 and hybrid.held_saturated == 3   # the first one, free, grew it
