@@ -75,6 +75,23 @@ def release_pendant(client: ApiClient, key: bytes | None) -> None:
     raise SystemExit("the daemon did not take the ARM!: wrong key?")
 
 
+#: More of the cycle's deadlines missed than this and a tool warns (sim: the machine is
+#: probably too slow or too busy for the real-time simulation, and motions will fault).
+LATE_FRACTION_WARN = 0.1
+
+
+def late_cycle_warning(client: ApiClient) -> str | None:
+    """A warning when the daemon's cycle has so far missed many of its deadlines, else None."""
+    loop = client.call("status")["loop"]
+    ran, missed = loop["cycles"], loop["missed_deadlines"]
+    if ran < 25 or missed <= LATE_FRACTION_WARN * (ran + missed):
+        return None
+    return (f"warning: the daemon's cycle missed {missed} of {ran + missed} deadlines so far "
+            f"(period p99 {loop['period_p99_us'] / 1000:.1f} ms at {loop['rate_hz']:.0f} Hz): "
+            f"this machine is too slow or too busy for it now, expect faults "
+            f"(tools/bench cycle measures it)")
+
+
 def ready_robot(client: ApiClient, key: bytes | None) -> None:
     """ESTOP/FAULT/DISABLED -> ENABLED: release the pendant, reset, enable (never forced
     past a cause that is still there: the daemon refuses and the tool says why)."""
