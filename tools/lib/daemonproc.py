@@ -92,6 +92,13 @@ def late_cycle_warning(client: ApiClient) -> str | None:
             f"(tools/bench cycle measures it)")
 
 
+def warn_if_cycle_late(client: ApiClient) -> None:
+    """Print :func:`late_cycle_warning` to stderr when there is one."""
+    late = late_cycle_warning(client)
+    if late:
+        print(late, file=sys.stderr, flush=True)
+
+
 def ready_robot(client: ApiClient, key: bytes | None) -> None:
     """ESTOP/FAULT/DISABLED -> ENABLED: release the pendant, reset, enable (never forced
     past a cause that is still there: the daemon refuses and the tool says why)."""
