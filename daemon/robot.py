@@ -203,8 +203,8 @@ class Robot:
         self._rx_event = threading.Event()
         self._on_change = on_change or (lambda: None)
         self._on_healthy_cycle = on_healthy_cycle or (lambda: None)
-        self._heartbeat_every = max(1, round(config.bus.master_heartbeat_ms / 1000.0
-                                             * config.bus.cycle_hz))
+        self._heartbeat_period_s = config.bus.master_heartbeat_ms / 1000.0
+        self._next_heartbeat = 0.0
         self._master_hb_id = 0x700 + config.bus.master_node_id
         self._last_rx_time = time.monotonic()
         self.reset_blockers: list[str] = []
@@ -482,8 +482,7 @@ class Robot:
                     self._check_bending()
                     for axis in self.axes:
                         axis.drive.send(axis.last_cw, axis.target)
-            if tick.index % self._heartbeat_every == 0:
-                self.network.send_message(self._master_hb_id, [0x05])   # our own heartbeat
+            self._send_heartbeat_when_due(tick.started)
             if self._record is not None:
                 ax = self.axes
                 self._record(tick.index, self.state.value, [a.drive.statusword for a in ax],
@@ -501,6 +500,13 @@ class Robot:
         self._bus_error_since = None
         if now - self._last_rx_time < 1.0 and tick.overrun_streak < 3:
             self._on_healthy_cycle()        # feeds the systemd watchdog
+
+    def _send_heartbeat_when_due(self, now: float) -> None:
+        """Our own heartbeat, by the clock: a late cycle skips cycle numbers, and a count of
+        cycles then skipped beats until the drives' consumer timeout quick-stopped them."""
+        if now >= self._next_heartbeat:
+            self.network.send_message(self._master_hb_id, [0x05])
+            self._next_heartbeat = now + self._heartbeat_period_s
 
     def _apply_stream(self, now: float) -> None:
         """While ENABLED, the runner's interpolated targets are the kinematic axes' goals.

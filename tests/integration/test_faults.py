@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import time
 
+import can
 import pytest
 
+from daemon.cycle import Tick
 from daemon.robot import CommandError, RobotState
 
 
@@ -89,6 +91,28 @@ def test_heartbeat_loss_on_the_drive_side_quick_stops_it(rig) -> None:
     assert drive.motor.at_rest and drive.state.value == "SWITCH ON DISABLED"
     assert drive.error_code == 0x8130
     assert drive.nmt_state == 127                         # 0x1029 = 0: pre-operational
+
+
+def test_late_cycles_that_skip_cycle_numbers_still_send_the_heartbeat(rig) -> None:
+    """A late cycle skips the cycle numbers it missed: with beats counted in cycles, a host
+    that ran behind skipped them, and the drives' consumer timeout quick-stopped them."""
+    rig.enable()
+    rig.cycle.stop()                                      # the test steps the cycle itself
+    listener = can.Bus(interface="virtual", channel=rig.config.bus.channel)
+    try:
+        period = rig.config.cycle_period_s
+        t0 = time.monotonic()
+        beats = []
+        for k in range(1, 121, 2):                        # every other cycle missed: odd ones
+            rig.robot.cycle(Tick(k, t0 + k * period, t0 + k * period, 1))
+            while (msg := listener.recv(0)) is not None:
+                if msg.arbitration_id == 0x700 + rig.config.bus.master_node_id:
+                    beats.append(k * period)
+    finally:
+        listener.shutdown()
+    gap = rig.config.bus.master_heartbeat_ms / 1000.0 + 2 * period
+    assert len(beats) >= 120 * period / gap, beats
+    assert max(b - a for a, b in zip(beats, beats[1:])) <= gap, beats
 
 
 def test_host_following_error_catches_a_blocked_axis(rig) -> None:
