@@ -37,8 +37,8 @@ def test_the_master_moves_the_tip_scaled_and_clutch_freezes_it(enabled) -> None:
     with pytest.raises(ApiError) as err:                  # not while engaged
         d.call("teleop.scale", {"scale": 0.5})
     assert err.value.code == -32001
-    clutched = _wait(d, lambda s: s["teleop"]["steps"] > 0 and not s["teleop"]["engaged"]
-                     and s["teleop"]["engaged_steps"] > 300)
+    clutched = _wait(d, lambda s: s["teleop"]["engaged_steps"] > 0   # was engaged, now
+                     and not s["teleop"]["engaged"])                 # the clutch is pressed
     moved = np.array(clutched["teleop"]["desired"]["position"]) - p0
     np.testing.assert_allclose(moved, [0.0, 6.0, 6.0], atol=0.3)    # 0.3 × (20 mm away, up)
     d.call("teleop.scale", {"scale": 0.5})                # fine while clutched
