@@ -111,7 +111,7 @@ def test_late_cycles_that_skip_cycle_numbers_still_send_the_heartbeat(rig) -> No
     finally:
         listener.shutdown()
     gap = rig.config.bus.master_heartbeat_ms / 1000.0 + 2 * period
-    assert len(beats) >= 120 * period / gap, beats
+    assert beats and beats[0] <= gap and 120 * period - beats[-1] <= gap, beats
     assert max(b - a for a, b in zip(beats, beats[1:])) <= gap, beats
 
 
