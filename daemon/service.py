@@ -162,6 +162,9 @@ class Daemon:
             self.config.resolve(safety.blackbox_dir) if safety.blackbox_dir
             else state_directory() / "blackbox", [a.name for a in self.config.axes],
             rows=int(safety.blackbox_seconds * self.config.bus.cycle_hz))
+        if self.blackbox.recovered is not None:
+            log.warning("blackbox.recovered", path=str(self.blackbox.recovered),
+                        reason="the previous process did not stop cleanly")
         await self._start_telemetry()
         t0 = time.monotonic()
         reports = await asyncio.to_thread(bring_up, self.network, drives)
@@ -519,7 +522,9 @@ class Daemon:
                                      "dome_height_mm": self.config.safety.dome_height_mm,
                                      "max_bend_deg": self.config.safety.max_bend_deg},
                        "blackbox": {"ring": str(self.blackbox.ring_path),
-                                    "last_dump": self.last_blackbox}},
+                                    "last_dump": self.last_blackbox,
+                                    "recovered": None if self.blackbox.recovered is None
+                                    else str(self.blackbox.recovered)}},
             "api": {"clients": self.api.connections},
             "uptime_s": round(time.monotonic() - self.started_at, 3),
             "bringup_s": None if self.bringup_s is None else round(self.bringup_s, 4),

@@ -38,9 +38,32 @@ def test_rows_survive_a_killed_process(tmp_path: Path) -> None:
             "os.kill(os.getpid(), 9)")
     proc = subprocess.run([sys.executable, "-c", code])
     assert proc.returncode == -9                    # no flush, no clean-up
-    rows = BlackBox(tmp_path, AXES, rows=50).rows()
-    assert list(rows["cycle"]) == list(range(20, 70))
-    assert (rows["state"] == BlackBox.STATES.index("FAULT")).all()
+    box = BlackBox(tmp_path, AXES, rows=50)         # the next process saves them first
+    assert box.recovered is not None and box.recovered.name.endswith("-unclean.npz")
+    saved = np.load(box.recovered)
+    assert list(saved["rows"]["cycle"]) == list(range(20, 70))
+    assert (saved["rows"]["state"] == BlackBox.STATES.index("FAULT")).all()
+    assert "did not stop cleanly" in str(saved["meta"][0])
+    assert len(box.rows()) == 0                     # and starts its own ring empty
+
+
+def test_a_new_run_dumps_only_its_own_cycles(tmp_path: Path) -> None:
+    """The earlier run's higher cycle numbers sorted after this run's, as if the newest."""
+    first = BlackBox(tmp_path, AXES, rows=100)
+    _fill(first, range(1000, 1100))
+    first.close()
+    second = BlackBox(tmp_path, AXES, rows=100)
+    assert second.recovered is None                 # a clean stop leaves nothing to save
+    _fill(second, range(30))
+    saved = np.load(second.dump("fault"))
+    assert list(saved["rows"]["cycle"]) == list(range(30))
+
+
+def test_skipped_cycle_numbers_leave_no_lap_old_rows(tmp_path: Path) -> None:
+    box = BlackBox(tmp_path, AXES, rows=10)
+    _fill(box, range(0, 10))
+    _fill(box, range(10, 30, 2))                    # late cycles: every other number missed
+    assert list(box.rows()["cycle"]) == list(range(20, 30, 2))
 
 
 def test_a_ring_of_another_shape_starts_over(tmp_path: Path) -> None:
