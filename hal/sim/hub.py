@@ -82,6 +82,7 @@ class _Client:
     forwarding: bool = False
     forward_timer: asyncio.TimerHandle | None = None
     held: list[bytes] = field(default_factory=list)   # frames waiting for forwarding
+    outgoing: list[bytes] = field(default_factory=list)  # this loop turn's frames, one write
 
 
 @dataclass(eq=False)
@@ -285,7 +286,7 @@ class CanHub:
         with self._lock:
             self._clients.add(client)
         log.info("can hub client %s connected", client.peer)
-        writer.write(b"< hi >")
+        self._queue(client, b"< hi >")
         buf = bytearray()
         try:
             while True:
@@ -342,7 +343,7 @@ class CanHub:
 
     def _reply_error(self, client: _Client, text: str) -> None:
         log.warning("can hub client %s sent a bad command: %s", client.peer, text)
-        client.writer.write(f"< error {text} >".encode("ascii"))
+        self._queue(client, f"< error {text} >".encode("ascii"))
 
     def _execute(self, client: _Client, body: bytes) -> None:
         try:
@@ -359,7 +360,7 @@ class CanHub:
         elif cmd == "rawmode":
             self._cmd_rawmode(client, args)
         elif cmd == "echo":
-            client.writer.write(b"< echo >")
+            self._queue(client, b"< echo >")
         else:
             raise _ProtocolError("unknown command")
 
@@ -373,14 +374,14 @@ class CanHub:
             chan.clients.add(client)
             client.channel = chan
             self._changed.notify_all()
-        client.writer.write(b"< ok >")
+        self._queue(client, b"< ok >")
 
     def _cmd_rawmode(self, client: _Client, args: list[str]) -> None:
         if args:
             raise _ProtocolError("rawmode takes no arguments")
         if client.channel is None:
             raise _ProtocolError("no channel open")
-        client.writer.write(b"< ok >")
+        self._queue(client, b"< ok >")
         if not client.rawmode:
             client.rawmode = True
             loop = asyncio.get_running_loop()
@@ -397,7 +398,7 @@ class CanHub:
             held, client.held = client.held, []
             self._changed.notify_all()
         for line in held:
-            self._deliver(client, line)
+            self._queue(client, line)
 
     def _cmd_send(self, client: _Client, args: list[str]) -> None:
         if client.channel is None:
@@ -433,7 +434,7 @@ class CanHub:
                     c.held.append(line)
             ports = [p for p in chan.ports if p is not sender]
         for receiver in receivers:
-            self._deliver(receiver, line)
+            self._queue(receiver, line)
         for port in ports:
             try:
                 port.on_frame(can_id, extended, data, wall)
@@ -459,12 +460,23 @@ class CanHub:
             if chan is not None and port in chan.ports:
                 chan.ports.remove(port)
 
-    def _deliver(self, receiver: _Client, line: bytes) -> None:
-        """Queue a frame without awaiting, so a slow reader never stalls the bus."""
+    def _queue(self, receiver: _Client, line: bytes) -> None:
+        """Queue a frame or a reply without awaiting, so a slow reader never stalls the bus.
+
+        What one loop turn queues goes out in one write, in order: the seven TPDOs that answer
+        a SYNC then cost the reader one wake-up and one segment instead of seven.
+        """
+        if not receiver.outgoing:
+            assert self._loop is not None
+            self._loop.call_soon(self._flush, receiver)
+        receiver.outgoing.append(line)
+
+    def _flush(self, receiver: _Client) -> None:
+        lines, receiver.outgoing = receiver.outgoing, []
         transport = receiver.writer.transport
         if transport.is_closing():
             return
-        receiver.writer.write(line)
+        receiver.writer.write(b"".join(lines))
         backlog = transport.get_write_buffer_size()
         if backlog > self._max_client_buffer:
             log.warning(

@@ -199,13 +199,15 @@ class Simulator:
             with self.lock:
                 for drive in self.drives.values():
                     drive.tick(dt)
-                if self._twin_nodes is not None and now - last_twin >= twin_period:
+                twin_due = self._twin_nodes is not None and now - last_twin >= twin_period
+                if twin_due:
                     counts = [self.drives[n].motor.position for n in self._twin_nodes]
-                    p, q = self.twin.step(counts, now - last_twin)
-                    last_twin = now
-                    self.tracked_tip = (p, q)          # what a registered tracker sees
-                    tp, tq = self.twin.last_true
-                    self.true_tip = (tp.tolist(), tq.tolist())
+            if twin_due:                               # outside the lock: a SYNC that comes
+                p, q = self.twin.step(counts, now - last_twin)   # meanwhile is answered now
+                last_twin = now
+                self.tracked_tip = (p, q)              # what a registered tracker sees
+                tp, tq = self.twin.last_true
+                self.true_tip = (tp.tolist(), tq.tolist())
 
     # ----------------------------------------------------------------------- faults
     def inject_request(self, params: Any) -> dict[str, Any]:
