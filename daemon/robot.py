@@ -27,6 +27,7 @@ from controllers.profile import step_towards
 from daemon.config import AxisConfig, Config
 from daemon.cycle import Tick
 from hal.axes import DriveAxis
+from hal.bus import corked
 from hal.cia402 import Cw, Goal, PpSetpoint, State, decode, describe_statusword, likely_cause
 from safety.estop import EstopLatch, StopPath
 from safety.limits import FAULT_AFTER as LIMIT_FAULT_AFTER
@@ -480,9 +481,10 @@ class Robot:
                     for axis in self.axes:
                         self._command_axis(axis, goal, dt)
                     self._check_bending()
-                    for axis in self.axes:
-                        axis.drive.send(axis.last_cw, axis.target)
-            self._send_heartbeat_when_due(tick.started)
+                    with corked(self.network.bus):   # one write on a TCP bus (the simulator)
+                        for axis in self.axes:
+                            axis.drive.send(axis.last_cw, axis.target)
+                        self._send_heartbeat_when_due(tick.started)
             if self._record is not None:
                 ax = self.axes
                 self._record(tick.index, self.state.value, [a.drive.statusword for a in ax],

@@ -45,7 +45,7 @@ from daemon.tracker import Tracker
 from safety.redundancy import Redundancy
 from hal.registration import Registration
 from hal.axes import DriveAxis, bring_up
-from hal.bus import bus_kwargs
+from hal.bus import open_bus
 from hal.emcy import describe_emcy
 from safety.blackbox import BlackBox
 from safety.estop import PendantListener
@@ -148,8 +148,8 @@ class Daemon:
         self._loop = asyncio.get_running_loop()
         self._change = self._loop.create_future()
         port = self.sim.endpoint["can_endpoint"]["port"] if self.sim else None
-        kwargs = bus_kwargs(self.config.bus, port)
-        self.network.connect(**kwargs)
+        self.network.bus = open_bus(self.config.bus, port)
+        self.network.connect()
         drives = [DriveAxis(self.network, a, self.config.drives, self.config.bus,
                             self.config.cycle_period_s) for a in self.config.axes]
         self.calibration = calibration.load(self._calibration_path(),

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Any
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
+from typing import Any, ContextManager
 
 import can
+from can.interfaces.socketcand.socketcand import (SocketCanDaemonBus,
+                                                  convert_can_message_to_ascii_message)
 
 from daemon.config import BusConfig
 
@@ -28,4 +33,43 @@ def bus_kwargs(cfg: BusConfig, port: int | None = None) -> dict[str, Any]:
 
 
 def open_bus(cfg: BusConfig, port: int | None = None) -> can.BusABC:
-    return can.Bus(**bus_kwargs(cfg, port))
+    kwargs = bus_kwargs(cfg, port)
+    if kwargs.pop("interface") == "socketcand":
+        return CorkingSocketcandBus(**kwargs)
+    return can.Bus(interface=cfg.interface, **kwargs)
+
+
+class CorkingSocketcandBus(SocketCanDaemonBus):
+    """socketcand whose frames sent inside :meth:`corked` leave in one TCP write.
+
+    The cycle's seven RPDOs and the heartbeat were eight writes, each a system call and a
+    hand-back of the GIL that a slow host took milliseconds to return. Only the corking
+    thread's frames wait for the write; any other thread's (an e-stop's) go at once.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self._cork_owner: int | None = None
+        self._corked: list[str] = []
+
+    @contextmanager
+    def corked(self) -> Iterator[None]:
+        self._corked, self._cork_owner = [], threading.get_ident()
+        try:
+            yield
+        finally:
+            self._cork_owner = None
+            if self._corked:
+                self._tcp_send("".join(self._corked))
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        line = convert_can_message_to_ascii_message(msg)
+        if self._cork_owner == threading.get_ident():
+            self._corked.append(line)
+        else:
+            self._tcp_send(line)
+
+
+def corked(bus: can.BusABC | None) -> ContextManager[None]:
+    """Frames the calling thread sends inside go out together, where the bus can do that."""
+    return bus.corked() if isinstance(bus, CorkingSocketcandBus) else nullcontext()

@@ -1,0 +1,97 @@
+"""The daemon's socketcand bus: corked frames leave in one write; the hub answers likewise."""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+import threading
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from daemon.config import load_config
+from hal.bus import CorkingSocketcandBus, corked, open_bus
+from hal.sim.hub import CanHub
+
+pytestmark = pytest.mark.timeout(60)
+
+WAIT_S = 5.0
+
+
+@pytest.fixture
+def hub() -> Iterator[CanHub]:
+    hub = CanHub()
+    hub.start_in_thread()
+    yield hub
+    hub.stop_in_thread()
+
+
+def _bus_config(hub: CanHub, interface: str = "socketcand"):
+    bus = load_config("config/sim.toml").bus
+    return dataclasses.replace(bus, interface=interface, channel="x", port=hub.port)
+
+
+def test_corked_frames_wait_for_the_end_and_other_threads_do_not(hub: CanHub) -> None:
+    sender = open_bus(_bus_config(hub))
+    receiver = can.Bus(interface="socketcand", host="127.0.0.1", port=hub.port, channel="x",
+                       tcp_tune=True)
+    try:
+        assert isinstance(sender, CorkingSocketcandBus)
+        assert hub.wait_for_forwarding("x", 2, WAIT_S)
+        with corked(sender):
+            for k in range(3):
+                sender.send(can.Message(arbitration_id=0x201 + k, data=[k], is_extended_id=False))
+            stop = threading.Thread(target=sender.send, args=(
+                can.Message(arbitration_id=0x081, data=[0x80], is_extended_id=False),))
+            stop.start()                            # an e-stop's frame: not held by the cork
+            stop.join()
+            first = receiver.recv(WAIT_S)
+            assert first is not None and first.arbitration_id == 0x081
+        got = [receiver.recv(WAIT_S) for _ in range(3)]
+        assert [m.arbitration_id for m in got if m is not None] == [0x201, 0x202, 0x203]
+        assert [bytes(m.data) for m in got if m is not None] == [b"\x00", b"\x01", b"\x02"]
+    finally:
+        sender.shutdown()
+        receiver.shutdown()
+
+
+def test_corked_is_a_no_op_on_other_buses() -> None:
+    bus = can.Bus(interface="virtual", channel="cork-test")
+    listener = can.Bus(interface="virtual", channel="cork-test")
+    try:
+        with corked(bus):
+            bus.send(can.Message(arbitration_id=0x123, data=[1], is_extended_id=False))
+            msg = listener.recv(WAIT_S)             # went at once
+        assert msg is not None and msg.arbitration_id == 0x123
+    finally:
+        bus.shutdown()
+        listener.shutdown()
+
+
+def test_frames_one_hub_turn_sends_reach_a_client_in_one_write(hub: CanHub) -> None:
+    """The seven TPDOs that answer a SYNC: one write, so the reader wakes once for them."""
+    sock = socket.create_connection(("127.0.0.1", hub.port), timeout=WAIT_S)
+    try:
+        assert sock.recv(64) == b"< hi >"
+        for command in (b"< open x >", b"< rawmode >"):
+            sock.sendall(command)
+            assert sock.recv(64) == b"< ok >"
+        assert hub.wait_for_forwarding("x", 1, WAIT_S)
+        (client,) = hub._clients
+        writes: list[bytes] = []
+        write = client.writer.write
+        client.writer.write = lambda data: (writes.append(data), write(data))  # type: ignore
+        port = hub.attach("x", lambda *frame: None)
+        hub_loop = hub._loop
+        assert hub_loop is not None
+        hub_loop.call_soon_threadsafe(lambda: [port.send(0x181 + k, bytes([k])) for k in range(7)])
+        data = b""
+        while data.count(b">") < 7:
+            data += sock.recv(65536)
+        assert len(writes) == 1 and writes[0] == data
+        assert data.count(b"< frame 18") == 7, data
+        assert [data.find(f"< frame 18{k + 1} ".encode()) for k in range(7)] == sorted(
+            data.find(f"< frame 18{k + 1} ".encode()) for k in range(7))
+    finally:
+        sock.close()
