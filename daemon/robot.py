@@ -28,7 +28,8 @@ from daemon.config import AxisConfig, Config
 from daemon.cycle import Tick
 from hal.axes import DriveAxis
 from hal.bus import corked
-from hal.cia402 import Cw, Goal, PpSetpoint, State, decode, describe_statusword, likely_cause
+from hal.cia402 import (SW_TARGET_REACHED, Cw, Goal, PpSetpoint, State, decode,
+                        describe_statusword, likely_cause)
 from safety.estop import EstopLatch, StopPath
 from safety.limits import FAULT_AFTER as LIMIT_FAULT_AFTER
 from safety.limits import AxisLimiter
@@ -431,7 +432,9 @@ class Robot:
         axis = self._by_name[name]
         if abs(axis.drive.position - axis.profile.goal) > 1:
             return True
-        return axis.drive.mode != MODE_PP and axis.profile.moving
+        if axis.drive.mode == MODE_PP:               # the drive's own profile: passing the goal
+            return not axis.drive.statusword & SW_TARGET_REACHED   # at speed is not there
+        return axis.profile.moving
 
     # ----------------------------------------------------------------------- helpers
     def _set_state(self, state: RobotState) -> None:
