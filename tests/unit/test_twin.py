@@ -1,6 +1,6 @@
 """hal.sim.twin: determinism, home pose, history dependence, the parameter file, and the
-calibration as behaviour (Table I within 15 %, open-loop rectangle within 25 % of the paper, and
-the bounded twist for the next dataset also at task B's poses)."""
+calibration as behaviour (Table I within 15 %, open-loop rectangle and task B's orientation
+within 25 % of the paper)."""
 
 from __future__ import annotations
 
@@ -215,21 +215,17 @@ def test_open_loop_rectangle_within_25_percent_of_the_paper_jacobian() -> None:
     assert abs(res["rect_ori_rmse_deg"] - PAPER_RECT_JACOBIAN[1]) <= 0.25 * PAPER_RECT_JACOBIAN[1]
 
 
-#: docs/twin.md, experiment 3: the bounded distal twist for the next dataset.
-BOUNDED_TWIST = {"distal_rad_per_rad2": 2.0, "distal_max_deg": 10.5}
+#: docs/twin.md, experiment 3: the distal twist before its bound was calibrated.
+UNBOUNDED_TWIST = {"distal_rad_per_rad2": 0.75, "distal_max_deg": 0.0}
 
 
-def test_the_bounded_twist_fits_task_b_and_keeps_the_rectangle() -> None:
-    bounded = PARAMS.replace(twist=BOUNDED_TWIST)
-    res = open_loop_orientation(bounded, seed=0)
+def test_open_loop_task_b_orientation_within_25_percent_of_the_papers_implied_value() -> None:
+    res = open_loop_orientation(PARAMS, seed=0)
     assert res["task_b_ik_not_converged"] == 0 and res["task_b_samples"] == 48
     assert abs(res["task_b_ori_rmse_deg_rel_dev"]) <= 0.25
     paper_pos = res["task_b_pos_rmse_mm_paper"]              # position: not calibrated there
     assert paper_pos < res["task_b_pos_rmse_mm"] < 2 * paper_pos
-    rect = open_loop_rectangle(bounded, seed=0)
-    assert abs(rect["rect_pos_rmse_mm_rel_dev"]) <= 0.25
-    assert abs(rect["rect_ori_rmse_deg_rel_dev"]) <= 0.25
-    unbounded = open_loop_orientation(PARAMS, seed=0)           # the present values
+    unbounded = open_loop_orientation(PARAMS.replace(twist=UNBOUNDED_TWIST), seed=0)
     assert unbounded["task_b_ori_rmse_deg"] > 1.5 * res["task_b_ori_rmse_deg"]
 
 
