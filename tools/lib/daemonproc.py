@@ -88,8 +88,9 @@ def late_cycle_warning(client: ApiClient) -> str | None:
         return None
     return (f"warning: the daemon's cycle missed {missed} of {ran + missed} deadlines so far "
             f"(period p99 {loop['period_p99_us'] / 1000:.1f} ms at {loop['rate_hz']:.0f} Hz): "
-            f"this machine is too slow or too busy for it now, expect faults "
-            f"(tools/bench cycle measures it)")
+            f"this machine is too slow or too busy for it now: the robot lags its commands "
+            f"and the numbers are worse than on a host that keeps up (tools/bench cycle "
+            f"measures it)")
 
 
 def warn_if_cycle_late(client: ApiClient) -> None:
