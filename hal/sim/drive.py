@@ -523,6 +523,10 @@ class SimDrive:
     def set_silent(self, silent: bool) -> None:
         """Fault injection: the node is cut off the bus (sends and hears nothing)."""
         with self._lock:
+            if not silent and self._consumers:
+                # What the silence already did: a real drive's consumer timeout ran out in it
+                # (the clock thread may not have looked yet, and then tripped after the reset).
+                self._check_consumer()
             self.silent = silent
             if silent:
                 self.node.nmt.stop_heartbeat()

@@ -934,3 +934,29 @@ def test_invalid_fault_parameters_raise_value_error(bench: Bench) -> None:
     # nothing was changed by the rejected calls
     assert bench.state(1) is S.SWITCH_ON_DISABLED and bench.read(1, 0x1003, 0) == 0
     assert bench.read(1, 0x1018, 1) == 0x9A
+
+
+def test_a_silence_longer_than_the_consumer_time_has_tripped_it_when_it_ends() -> None:
+    """A real drive's consumer timeout runs out during the silence. The simulated one looked
+    only on its clock's next tick, which could come after the silence ended, and then it
+    tripped once the daemon's reset had already passed (pre-operational, no TPDO)."""
+    from hal.sim.drive import SimDrive
+    from hal.sim.motor import AxisMotor
+    now = [100.0]
+    network = canopen.Network()
+    network.connect(interface="virtual", channel=f"silence-{uuid.uuid4()}")
+    try:
+        drive = SimDrive(network, 3, AxisMotor(1e5, 1e6), threading.RLock(), clock=lambda: now[0])
+        drive.node.set_data(0x1016, 1, ((MASTER_ID << 16) | 400).to_bytes(4, "little"))
+        drive.node.set_data(0x1029, 1, b"\x00")           # a comm error: pre-operational
+        drive._on_nmt(0, bytearray([0x01, 3]), 0.0)       # NMT start: operational
+        drive._on_heartbeat(0x700 + MASTER_ID, bytearray([5]), 0.0)
+        drive.set_silent(True)
+        now[0] += 0.5                                     # no tick in between
+        drive.set_silent(False)
+        assert drive.error_code == 0x8130 and drive.nmt_state == NMT_PREOP
+        drive._on_heartbeat(0x700 + MASTER_ID, bytearray([5]), 0.0)
+        drive.tick(0.001)                                 # beating again: alive, not tripped
+        assert not drive._consumer_tripped
+    finally:
+        network.disconnect()
