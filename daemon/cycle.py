@@ -24,6 +24,7 @@ log = structlog.get_logger(__name__)
 SPIN_MARGIN_S = 0.0003      # sleep until this long before the deadline, then spin
 PR_SET_TIMERSLACK = 29      # prctl: the kernel may delay this thread's wake-ups by the slack
 STATS_WINDOW = 7500         # periods kept for percentiles: 30 s at 250 Hz
+STATS_REFRESH_S = 0.5       # percentiles at most this old: each costs ms of GIL on a slow host
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,7 @@ class CycleThread:
         self._thread: threading.Thread | None = None
         self._periods: deque[float] = deque(maxlen=STATS_WINDOW)
         self._bodies: deque[float] = deque(maxlen=STATS_WINDOW)
+        self._percentiles: tuple[float, dict[str, float]] | None = None   # (when, values)
         self.cycles = 0
         self.overruns = 0
         self.missed_deadlines = 0      # deadlines skipped after overruns (no cycle ran)
@@ -185,20 +187,28 @@ class CycleThread:
         """Start a fresh measurement window (benchmarks); counters restart from zero."""
         self._periods.clear()
         self._bodies.clear()
+        self._percentiles = None
         self.overruns = 0
         self.missed_deadlines = 0
         self._reset_pending = True
 
     def stats(self) -> CycleStats:
+        """Counters as they are; percentiles at most ``STATS_REFRESH_S`` old. A client polling
+        status at 20 Hz made the API thread hold the GIL ~9 % of the time for them alone."""
+        now = time.monotonic()
+        if self._percentiles is None or now - self._percentiles[0] >= STATS_REFRESH_S:
+            self._percentiles = (now, self._compute_percentiles())
+        return CycleStats(rate_hz=1.0 / self.period_s, cycles=self.cycles,
+                          overruns=self.overruns, missed_deadlines=self.missed_deadlines,
+                          **self._percentiles[1])
+
+    def _compute_percentiles(self) -> dict[str, float]:
         periods = np.fromiter(self._periods, dtype=float) * 1e6 if self._periods else np.zeros(1)
         bodies = np.fromiter(self._bodies, dtype=float) * 1e6 if self._bodies else np.zeros(1)
-        return CycleStats(
-            rate_hz=1.0 / self.period_s, cycles=self.cycles, overruns=self.overruns,
-            missed_deadlines=self.missed_deadlines,
-            period_p50_us=float(np.percentile(periods, 50)),
-            period_p99_us=float(np.percentile(periods, 99)),
-            period_max_us=float(periods.max()),
-            body_p99_us=float(np.percentile(bodies, 99)))
+        return {"period_p50_us": float(np.percentile(periods, 50)),
+                "period_p99_us": float(np.percentile(periods, 99)),
+                "period_max_us": float(periods.max()),
+                "body_p99_us": float(np.percentile(bodies, 99))}
 
 
 def _sleep_until(deadline: float) -> None:
