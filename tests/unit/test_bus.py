@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import socket
 import threading
-from collections.abc import Iterator
 
 import can
 import pytest
@@ -17,14 +16,6 @@ from hal.sim.hub import CanHub
 pytestmark = pytest.mark.timeout(60)
 
 WAIT_S = 5.0
-
-
-@pytest.fixture
-def hub() -> Iterator[CanHub]:
-    hub = CanHub()
-    hub.start_in_thread()
-    yield hub
-    hub.stop_in_thread()
 
 
 def _bus_config(hub: CanHub, interface: str = "socketcand"):

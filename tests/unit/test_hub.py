@@ -71,14 +71,6 @@ class RawClient:
 
 
 @pytest.fixture
-def hub() -> Iterator[CanHub]:
-    hub = CanHub()
-    hub.start_in_thread()
-    yield hub
-    hub.stop_in_thread()
-
-
-@pytest.fixture
 def make_bus(hub: CanHub) -> Iterator[Callable[..., can.BusABC]]:
     buses: list[can.BusABC] = []
 
