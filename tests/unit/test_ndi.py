@@ -2,9 +2,8 @@
 
 Expected values come from the protocol note (shared/reference/ndi.md: CRC table §2, BX
 worked examples §6, TX example §7, error codes §4) and from three real NDI Aurora serial
-sessions recorded by IGSTK (shared/reference/aurora-recordings/). A few recorded replies and
-commands are copied below as golden bytes so the core checks run anywhere; the tests over the
-complete recordings run when the folder is found (or DESECT_NDI_RECORDINGS points at it).
+sessions recorded by IGSTK, vendored byte for byte in tests/data/aurora-recordings/ (a few
+recorded replies and commands are also copied below as golden bytes next to the checks).
 
 Recorded bytes: IGSTK test data, Copyright (c) 2002-2008 Insight Software Consortium,
 BSD 3-clause (full text in aurora-recordings/README.md).
@@ -681,21 +680,10 @@ REC_NAMES = ("aurora_stream_multichan_11_11_2005.txt", "aurora_stream_09_28_2005
              "aurora_stream_03_30_2005_1.txt")
 
 
-def _recordings_dir() -> Path | None:
-    env = os.environ.get("DESECT_NDI_RECORDINGS")
-    root = Path(__file__).resolve().parents[2]
-    candidates = ([Path(env)] if env else []) + [
-        root / "shared" / "reference" / "aurora-recordings",
-        root.parent / "shared" / "reference" / "aurora-recordings"]
-    for c in candidates:
-        if all((c / n).is_file() for n in REC_NAMES):
-            return c
-    return None
+# Vendored (BSD 3-clause, tests/data/aurora-recordings/README.md); another copy by env var.
+REC_DIR = Path(os.environ.get("DESECT_NDI_RECORDINGS")
+               or Path(__file__).resolve().parents[1] / "data" / "aurora-recordings")
 
-
-REC_DIR = _recordings_dir()
-needs_recordings = pytest.mark.skipif(REC_DIR is None, reason="Aurora recordings not found "
-                                      "(set DESECT_NDI_RECORDINGS)")
 
 _LAYOUT_A = re.compile(r"^\d+\.\d+  :    \(INFO\) (\d+)\. (command|receive)\[(\d+)\] (.*)$")
 _RECORD_B = re.compile(r"^(?:\d\d:\d\d:\d\d)?([<>]) ?(.*)$")
@@ -741,7 +729,6 @@ def load_layout_b(path: Path) -> list[tuple[str, bytes]]:
 
 
 def load(name: str) -> list[tuple[str, bytes]]:
-    assert REC_DIR is not None
     path = REC_DIR / name
     return load_layout_b(path) if name.endswith("_1.txt") else load_layout_a(path)
 
@@ -758,7 +745,6 @@ def _in_aurora_volume(p: tuple[float, float, float]) -> bool:
     return abs(x) <= 500 and abs(y) <= 500 and -700 <= z <= -20
 
 
-@needs_recordings
 @pytest.mark.parametrize("name", REC_NAMES)
 def test_recorded_replies_all_verify_and_commands_reencode(name: str) -> None:
     msgs = load(name)
@@ -774,7 +760,6 @@ def test_recorded_replies_all_verify_and_commands_reencode(name: str) -> None:
     assert kinds.count("reset") == REC_RESETS[name]
 
 
-@needs_recordings
 @pytest.mark.parametrize("name", REC_NAMES[:2])
 def test_recorded_tx_sessions(name: str) -> None:
     """Every TX reply parses, re-encodes byte for byte, and has sane poses and frames."""
@@ -819,7 +804,6 @@ def test_recorded_tx_sessions(name: str) -> None:
         assert all(s > 0 and s % 8 == 0 for s in steps), steps    # ndi.md §8: steps of 8
 
 
-@needs_recordings
 def test_recorded_tx_details() -> None:
     msgs = load(REC_NAMES[0])
     replies = [raw for d, raw in msgs if d == "<"]
@@ -828,7 +812,6 @@ def test_recorded_tx_details() -> None:
     assert TX_REC_OOV in [raw for d, raw in load(REC_NAMES[1]) if d == "<"]
 
 
-@needs_recordings
 def test_recorded_gx_session() -> None:
     """The Rev 005 transcript: every GX reply parses, re-encodes exactly, poses are sane."""
     msgs = load(REC_NAMES[2])
