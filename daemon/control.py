@@ -11,9 +11,10 @@ The cycle never waits for a controller, and a controller that stops feeding the 
 * A shadow controller steps beside the active one on the same inputs, drives nothing, and
   its divergence from the active output is kept for ``status``.
 * Fallback chain on a failed step (exception, non-finite or oversize output, ten steps in
-  a row that overran their period): the active controller → the Jacobian controller → hold (the motion
-  ends with an error and the axes hold their last target) → FAULT if even the stream goes
-  unfed. Each step is logged.
+  a row over the inference deadline: more CPU than the period, or four periods of wall
+  time): the active controller → the Jacobian controller → hold (the motion ends with an
+  error and the axes hold their last target) → FAULT if even the stream goes unfed. Each
+  step is logged.
 """
 
 from __future__ import annotations
@@ -38,10 +39,13 @@ log = structlog.get_logger(__name__)
 
 HISTORY_S = 5.0                  # commanded-counts history kept for warm-ups
 FALLBACK = "jacobian"
-LATE_STEPS_FAIL = 10             # steps in a row over their period = a controller that cannot
-#                                  keep up (late steps are still used: a stalled or starved
-#                                  vCPU delays a few; the stream's own deadline in the cycle
-#                                  catches a real hang)
+LATE_STEPS_FAIL = 10             # late steps in a row = a controller that cannot keep up
+#                                  (late steps are still used; the stream's own deadline in
+#                                  the cycle catches a real hang)
+LATE_WALL_PERIODS = 4.0          # a step is late when its own CPU time exceeds the period, or
+#                                  its wall time this many periods: on a loaded host the
+#                                  daemon's other threads hold the GIL for a step's length, and
+#                                  the fallback would be starved alike
 TrackerPose = Callable[[], "tuple[FloatArray, FloatArray, float] | None"]   # (p, R, age_s)
 
 
@@ -308,21 +312,16 @@ class ControllerRunner:
         return True
 
     def _guarded(self, controller: Controller, inp: ControlInput) -> FloatArray:
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.thread_time()
         out = np.asarray(controller.step(inp), dtype=float)
-        took = time.perf_counter() - t0
+        took, cpu = time.perf_counter() - t0, time.thread_time() - cpu0
         timer = getattr(controller, "timer", None)
         if timer is not None:
             timer.add(took)
         if out.shape != (6,) or not np.all(np.isfinite(out)):
             raise ControllerError(f"output is not 6 finite counts: {out!r}")
         period = self.period_ticks(controller) * self.tick_s
-        late = self._late_steps.get(controller.name, 0) + 1 if took > period else 0
-        self._late_steps[controller.name] = late
-        if late >= LATE_STEPS_FAIL:
-            raise ControllerError(f"{late} steps in a row took longer than the period "
-                                  f"{period * 1e3:.0f} ms (last {took * 1e3:.1f} ms: inference "
-                                  "deadline)")
+        self._check_deadline(controller.name, period, took, cpu)
         step = np.abs(out - inp.commanded_counts)
         room = self.ctx.max_counts_per_s * period * 1.05
         if np.any(step > room):
@@ -330,6 +329,16 @@ class ControllerRunner:
             raise ControllerError(f"step of {step[i]:.0f} counts on axis {i} exceeds the "
                                   f"{room[i]:.0f} the velocity limit allows per period")
         return out
+
+    def _check_deadline(self, name: str, period: float, wall_s: float, cpu_s: float) -> None:
+        """The inference deadline: LATE_STEPS_FAIL late steps in a row fail the controller."""
+        is_late = cpu_s > period or wall_s > LATE_WALL_PERIODS * period
+        late = self._late_steps.get(name, 0) + 1 if is_late else 0
+        self._late_steps[name] = late
+        if late >= LATE_STEPS_FAIL:
+            raise ControllerError(f"{late} steps in a row over the inference deadline (period "
+                                  f"{period * 1e3:.0f} ms; last step {cpu_s * 1e3:.1f} ms CPU, "
+                                  f"{wall_s * 1e3:.1f} ms wall)")
 
     def _step_with_fallback(self, inp: ControlInput, motion: Motion) -> FloatArray | None:
         active = self.active

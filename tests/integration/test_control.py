@@ -55,6 +55,24 @@ class Hanging(Failing):
         return super().step(inp)
 
 
+class Slow(Failing):
+    """A controller whose steps take 1.5 periods: of its own CPU, or waiting (as when the
+    daemon's other threads hold the GIL on a loaded host)."""
+
+    def __init__(self, ctx: ControlContext, busy: bool) -> None:
+        super().__init__(ctx, "slow", fail=False)
+        self.busy = busy
+
+    def step(self, inp):
+        if self.busy:
+            end = time.thread_time() + 1.5 * self.period_s
+            while time.thread_time() < end:
+                pass
+        else:
+            threading.Event().wait(1.5 * self.period_s)
+        return super().step(inp)
+
+
 @pytest.fixture
 def runner(rig) -> Iterator[ControllerRunner]:
     rig.enable()
@@ -148,6 +166,26 @@ def test_a_hung_controller_trips_the_inference_deadline_fault(rig, runner) -> No
         hanging.release.set()
     assert _wait(rig, motion.done, 2.0) and "FAULT" in motion.error
     assert not rig.robot.streaming
+
+
+def test_a_controller_that_needs_more_cpu_than_its_period_falls_back(rig, runner) -> None:
+    slow = Slow(runner.ctx, busy=True)
+    runner.add(slow)
+    assert _wait(rig, runner.request_activate("slow"), 1.0)
+    motion = _move(runner, [1.0, 5.0, 0.0], duration=3.0)
+    assert _wait(rig, motion.done, 8.0) and motion.error is None, motion.error
+    assert runner.fallbacks[0]["from"] == "slow" and runner.fallbacks[0]["to"] == "jacobian"
+    assert "inference deadline" in runner.fallbacks[0]["reason"]
+    assert slow.steps == 10                      # exactly LATE_STEPS_FAIL late steps
+
+
+def test_a_controller_kept_waiting_past_its_period_is_not_failed(rig, runner) -> None:
+    slow = Slow(runner.ctx, busy=False)
+    runner.add(slow)
+    assert _wait(rig, runner.request_activate("slow"), 1.0)
+    motion = _move(runner, [1.0, 5.0, 0.0], duration=1.0)
+    assert _wait(rig, motion.done, 8.0) and motion.error is None, motion.error
+    assert runner.fallbacks == [] and motion.controller == "slow" and slow.steps >= 20
 
 
 def test_shadow_runs_beside_and_drives_nothing(rig, runner) -> None:
