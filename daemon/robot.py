@@ -87,10 +87,13 @@ class Trapezoid:
     def track(self, reference: float, reference_velocity: float, dt: float) -> float:
         """Follow a moving reference: the time-optimal step solved in the frame moving with
         the reference, so a kink in the reference never asks more than ``amax`` (its velocity
-        jump is absorbed like an error) and a smooth one is followed without lag."""
+        jump is absorbed like an error) and a smooth one is followed without lag. A reference
+        at rest is arrived at and held exactly, as by :meth:`step` (without the snap the
+        discrete bang-bang dithers around it for ever)."""
         rel_p, rel_v = step_towards(self.position - (reference - reference_velocity * dt),
                                     self.velocity - reference_velocity, 0.0,
-                                    2.0 * self.vmax, self.amax, dt, snap=False)
+                                    2.0 * self.vmax, self.amax, dt,
+                                    snap=reference_velocity == 0.0)
         velocity = max(-self.vmax, min(self.vmax, reference_velocity + rel_v))
         if velocity == reference_velocity + rel_v:
             self.position = reference + rel_p
@@ -222,6 +225,7 @@ class Robot:
             [a.cfg.counts_per_unit for a in self._kinematic],
             config.safety.max_bend_deg) if len(self._kinematic) == len(KINEMATIC_AXES) else None
         self._bending_streak = 0
+        self.bending_overshoot_cycles = 0   # the profile's overshoot past the limit, clipped
         self._bending_sent: list[float] | None = None    # last cycle's kinematic targets
         self._stream: SetpointStream | None = None
         self.liveness = Liveness()
@@ -676,7 +680,10 @@ class Robot:
 
     def _check_bending(self) -> None:
         """Task-space net under every CSP command: segment bending scaled back to its limit.
-        Only while all kinematic axes follow targets: a hold is never turned into a move."""
+        Only while all kinematic axes follow targets: a hold is never turned into a move.
+        Repeated violations latch FAULT only when what was asked (the stream's or the
+        profile's goal) is past the limit; the profile's own overshoot past a goal inside
+        it (a controller steering along the limit) is clipped and counted, not a fault."""
         kin = self._kinematic
         if self._bending is None:
             return
@@ -691,6 +698,10 @@ class Robot:
         for axis, value in zip(kin, clipped):
             axis.target = int(round(value))
         self._bending_sent = [a.target for a in kin]
+        if self._bending.clip([a.profile.goal for a in kin], present)[1] is None:   # asked
+            self.bending_overshoot_cycles += 1
+            self._bending_streak = 0
+            return
         self._bending_streak += 1
         if self._bending_streak == 1:
             log.warning("limits.violation", limit="bending", detail=violation)

@@ -520,7 +520,9 @@ class Daemon:
                        "liveness": self.robot.liveness.status(),
                        "workspace": {"dome_radius_mm": self.config.safety.dome_radius_mm,
                                      "dome_height_mm": self.config.safety.dome_height_mm,
-                                     "max_bend_deg": self.config.safety.max_bend_deg},
+                                     "max_bend_deg": self.config.safety.max_bend_deg,
+                                     "bending_overshoot_cycles":
+                                         self.robot.bending_overshoot_cycles},
                        "blackbox": {"ring": str(self.blackbox.ring_path),
                                     "last_dump": self.last_blackbox,
                                     "recovered": None if self.blackbox.recovered is None

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import pytest
 
+from controllers.kinematics import RobotGeometry
 from daemon.robot import CommandError, RobotState
+from safety.workspace import BendingLimit
 
 
 def _states(rig) -> set[str]:
@@ -115,6 +120,59 @@ def test_jog_past_the_bending_limit_is_refused_naming_it(rig) -> None:
     assert not rig.robot.axis_moving("prox_0")
     rig.robot.jog("prox_0", 100000)                       # 63°: fine
     assert rig.wait_for(lambda: not rig.robot.axis_moving("prox_0"), cycles=1000)
+
+
+def _bending_net(rig) -> tuple[BendingLimit, list[float]]:
+    """The robot's bending limit and a recorder of the largest bending sent, per cycle."""
+    axes = rig.robot.axes[:6]
+    limit = BendingLimit(RobotGeometry.from_dict(dataclasses.asdict(rig.config.kinematics)),
+                         [a.cfg.counts_per_unit for a in axes], rig.config.safety.max_bend_deg)
+    return limit, [0.0]
+
+
+def _sent_bend_deg(limit: BendingLimit, rig) -> float:
+    return math.degrees(max(limit.bends([a.target for a in rig.robot.axes[:6]])))
+
+
+def _prox_0_at(limit: BendingLimit, deg: float) -> float:
+    """Counts of prox_0 alone that bend segment 1 by ``deg`` (the map is linear)."""
+    return 100000.0 * deg / math.degrees(limit.bends([100000.0, 0, 0, 0, 0, 0])[0])
+
+
+def test_a_stream_past_the_bending_limit_is_clipped_and_latches_fault(rig) -> None:
+    rig.enable()
+    limit, worst = _bending_net(rig)
+    rig.robot.begin_stream(5.0)
+    rig.robot.push_stream([_prox_0_at(limit, 95.0), 0, 0, 0, 0, 0], 0.8)
+
+    def faulted() -> bool:
+        worst[0] = max(worst[0], _sent_bend_deg(limit, rig))
+        return "limit" in rig.fault_codes()
+    assert rig.wait_for(faulted, cycles=1000)
+    fault = [f for f in rig.robot.snapshot()["faults"] if f["code"] == "limit"][0]
+    assert "segment 1 bending" in fault["message"] and "for 3 cycles" in fault["message"]
+    assert worst[0] <= 90.0 + 0.01                       # never sent past it (one count)
+
+
+def test_the_profile_overshooting_a_goal_just_inside_the_bending_limit_is_clipped_not_a_fault(
+        rig) -> None:
+    """A stream arriving at speed at 89.95° (a learned controller along the limit) makes the
+    tracking profile overshoot by v²/2a (about 1.8° here): clipped, counted, no FAULT."""
+    rig.enable()
+    limit, worst = _bending_net(rig)
+    goal = _prox_0_at(limit, 89.95)
+    speed = 0.5 * rig.robot.axes[0].profile.vmax
+    rig.robot.begin_stream(5.0)
+    rig.robot.push_stream([goal, 0, 0, 0, 0, 0], goal / speed)
+
+    def settled() -> bool:
+        worst[0] = max(worst[0], _sent_bend_deg(limit, rig))
+        return abs(rig.robot.axes[0].target - goal) < 2 and not rig.robot.axes[0].profile.moving
+    assert rig.wait_for(settled, cycles=1000)
+    assert rig.state() is RobotState.ENABLED, rig.robot.snapshot()["faults"]
+    assert rig.robot.bending_overshoot_cycles >= 3       # it did overshoot, for several cycles
+    assert worst[0] <= 90.0 + 0.01
+    rig.robot.end_stream()
 
 
 def test_enabled_past_the_bending_limit_the_segment_holds_and_may_only_come_back(make_rig) -> None:

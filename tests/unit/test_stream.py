@@ -37,3 +37,21 @@ def test_tracking_a_kinked_noisy_reference_never_exceeds_the_acceleration() -> N
         assert abs(profile.velocity) <= vmax + 1e-9
     assert worst_acc <= amax * (1 + 1e-9)
     assert np.mean(lags[100:]) < 0.01                       # follows, it does not trail
+
+
+def test_a_reference_that_stops_is_arrived_at_and_held_exactly() -> None:
+    """The end of a stream: the reference stops at full speed; the profile overshoots by
+    v²/2a, comes back within the acceleration, then rests on it (no dither)."""
+    dt, amax, vmax = 0.004, 2252800.0, 225280.0
+    profile = Trapezoid(0.0, vmax, amax)
+    goal, v = 141469.0, 0.5 * vmax
+    worst_acc, rest = 0.0, []
+    for k in range(600):
+        ref, rv = (v * k * dt, v) if v * k * dt < goal else (goal, 0.0)
+        v_before = profile.velocity
+        x = profile.track(ref, rv, dt)
+        worst_acc = max(worst_acc, abs(profile.velocity - v_before) / dt)
+        rest.append((x, profile.velocity))
+    assert worst_acc <= amax * (1 + 1e-9)
+    assert max(x for x, _ in rest) - goal == pytest.approx(v * v / (2 * amax), rel=0.2)
+    assert all(x == goal and vel == 0.0 for x, vel in rest[-100:])
