@@ -228,6 +228,10 @@ def load_model(path: str | Path, ctx: ControlContext) -> OnnxModel:
 #: travel at the velocity limit (it is blended in); more means it is wrong here: refused.
 TAKEOVER_STEPS = 2
 
+#: A learned step up to this many times what the velocity limit allows per period is scaled
+#: back to it, as the Jacobian controller's steps are; a larger one is a model wrong here.
+STEP_MARGIN = 1.5
+
 #: A learned output this far past the bending limit is scaled back to it, as inverse kinematics
 #: saturates the Jacobian controller at the same limit (a pose at the edge of the reach costs
 #: accuracy there, not the run); further past it the model is wrong here: refused.
@@ -257,7 +261,7 @@ class LearnedController:
         self.model = model
         self.timer = StepTimer()
         self.guard_trips = 0
-        self.limited_steps = 0          # outputs scaled back to the bending limit
+        self.limited_steps = 0          # outputs scaled back to the velocity or bending limit
         self.last_step_limited = False  # the last output was (for a feedback's anti-windup)
         self._ctx = ctx
         self._max_step_fraction = max_step_fraction
@@ -306,34 +310,39 @@ class LearnedController:
 
     def _guard(self, out: np.ndarray, start: FloatArray) -> FloatArray:
         """The model's counts if finite, a feasible step from ``start`` and inside the limits.
-        Past the bending limit by up to ``BENDING_MARGIN_DEG`` they are scaled back to it
-        (counted in ``limited_steps``); further, refused and the runner falls back, rather
-        than clipped by the cycle until it latches FAULT."""
+        A step up to ``STEP_MARGIN`` times the velocity limit, or an output past the bending
+        limit by up to ``BENDING_MARGIN_DEG``, is scaled back to the limit (counted in
+        ``limited_steps``); further, refused and the runner falls back, rather than clipped
+        by the cycle until it latches FAULT."""
         u = out.astype(float)
         ctx = self._ctx
         self.last_step_limited = False
-        # One fused test on the common path; NaN fails every comparison, so it lands below.
-        if np.all((np.abs(u - start) <= self._max_step) & (u >= ctx.min_counts)
-                  & (u <= ctx.max_counts)):
-            limited, bent = self._bending.clip(u, start)
-            if bent is None:
-                return u
+        ratio = np.abs(u - start) / self._max_step
+        worst = float(np.max(ratio))                # NaN in the output or start: NaN
+        if not worst <= 1.0:
+            if not np.all(np.isfinite(u)):
+                raise self._trip("non-finite output")
+            if not worst <= STEP_MARGIN:
+                i = int(np.argmax(ratio))
+                raise self._trip(f"step of {u[i] - start[i]:.0f} counts on {KINEMATIC_AXES[i]} "
+                                 f"exceeds {self._max_step[i]:.0f} per period by more than "
+                                 f"{STEP_MARGIN:g}×")
+            u = start + (u - start) / worst
+            self.last_step_limited = True
+        outside = (u < ctx.min_counts) | (u > ctx.max_counts)
+        if np.any(outside):
+            i = int(np.nonzero(outside)[0][0])
+            raise self._trip(f"{KINEMATIC_AXES[i]} target {u[i]:.0f} is outside the soft limits "
+                             f"[{ctx.min_counts[i]:.0f}, {ctx.max_counts[i]:.0f}]")
+        limited, bent = self._bending.clip(u, start)
+        if bent is not None:
             _, too_far = self._bending_refused.clip(u, start)
             if too_far is not None:
                 raise self._trip(f"{too_far} (bending limit + {BENDING_MARGIN_DEG:.0f}° margin)")
-            self.limited_steps += 1
+            u = np.array(limited)
             self.last_step_limited = True
-            return np.array(limited)
-        if not np.all(np.isfinite(u)):
-            raise self._trip("non-finite output")
-        ratio = np.abs(u - start) / self._max_step
-        i = int(np.argmax(ratio))
-        if not ratio[i] <= 1.0:                  # NaN start counts as too big a step
-            raise self._trip(f"step of {u[i] - start[i]:.0f} counts on {KINEMATIC_AXES[i]} "
-                             f"exceeds {self._max_step[i]:.0f} per period")
-        i = int(np.nonzero((u < ctx.min_counts) | (u > ctx.max_counts))[0][0])
-        raise self._trip(f"{KINEMATIC_AXES[i]} target {u[i]:.0f} is outside the soft limits "
-                         f"[{ctx.min_counts[i]:.0f}, {ctx.max_counts[i]:.0f}]")
+        self.limited_steps += int(self.last_step_limited)
+        return u
 
     def reset(self, inp: ControlInput) -> None:
         """Warm up on the window of the present state (the first run of a session is slow;

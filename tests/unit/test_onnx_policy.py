@@ -298,17 +298,27 @@ def test_guard_non_finite_output(tmp_path: Path) -> None:
 
 def test_guard_step_too_big(tmp_path: Path) -> None:
     ctl = controller(tmp_path, offset=[0, 0, 0, 50000.0, 0, 0])          # room: 22528 / period
-    with pytest.raises(ControllerError, match="step of 50000 counts on dist_135 exceeds 22528"):
+    with pytest.raises(ControllerError, match="step of 50000 counts on dist_135 exceeds 22528 "
+                                              "per period by more than 1.5×"):
         ctl.step(control_input(at_rest(np.zeros(6))))
     assert ctl.guard_trips == 1
 
 
 def test_guard_step_fraction(tmp_path: Path) -> None:
-    model = load(tmp_path, build.hold_model(build.metadata(CTX), offset=[0, 0, 0, 0, 0, 15000.0]))
+    model = load(tmp_path, build.hold_model(build.metadata(CTX), offset=[0, 0, 0, 0, 0, 20000.0]))
     inp = control_input(at_rest(np.zeros(6)))
-    assert LearnedController(model, CTX).step(inp)[5] == 15000.0
+    assert LearnedController(model, CTX).step(inp)[5] == 20000.0
     with pytest.raises(ControllerError, match="on translation exceeds 11264"):
-        LearnedController(model, CTX, max_step_fraction=0.5).step(inp)
+        LearnedController(model, CTX, max_step_fraction=0.5).step(inp)       # 1.78×
+
+
+def test_guard_scales_a_step_a_little_over_the_velocity_limit_back_to_it(tmp_path: Path) -> None:
+    """As the Jacobian's steps are: a model asking 1.3× the allowed step gets the allowed one,
+    in the same direction (every axis scaled alike), counted, not a fallback."""
+    ctl = controller(tmp_path, offset=[0, 0, -10000.0, 29000.0, 0, 0])    # room: 22528
+    out = ctl.step(control_input(at_rest(np.zeros(6))))
+    np.testing.assert_allclose(out, [0, 0, -22528.0 * 10000 / 29000, 22528.0, 0, 0])
+    assert (ctl.limited_steps, ctl.guard_trips) == (1, 0) and ctl.last_step_limited
 
 
 def test_guard_outside_the_soft_limits(tmp_path: Path) -> None:
