@@ -78,9 +78,13 @@ class ApiClient:
         if params is not None:
             request["params"] = params
         self._sock.sendall(json.dumps(request).encode() + b"\n")
-        deadline = time.monotonic() + (timeout or self.timeout)
+        wait = timeout or self.timeout
+        deadline = time.monotonic() + wait
         while True:
-            message = self._read(deadline)
+            try:
+                message = self._read(deadline)
+            except TimeoutError:
+                raise TimeoutError(f"{method}: no answer from the daemon in {wait:g} s") from None
             if "method" in message:
                 self.notifications.append(message)
             elif message.get("id") in (req_id, None):

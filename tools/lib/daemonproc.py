@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -49,6 +50,9 @@ def daemon_client(socket_path: str | None, sim: bool, timeout: float = 60.0
             client = wait_for_daemon(sock, timeout, alive=lambda: proc.poll() is None)
             with client:
                 yield client
+        except BaseException:
+            _keep_log(log.name)
+            raise
         finally:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
@@ -57,6 +61,14 @@ def daemon_client(socket_path: str | None, sim: bool, timeout: float = 60.0
                 except subprocess.TimeoutExpired:
                     proc.kill()
             log.close()
+
+
+def _keep_log(path: str) -> None:
+    """A failed tool's private daemon log outlives its temporary folder: the why is in it."""
+    kept = os.path.join(tempfile.gettempdir(), f"desect-tool-{os.getpid()}-desectd.log")
+    with contextlib.suppress(OSError):
+        shutil.copyfile(path, kept)
+        print(f"the tool's daemon log: {kept}", file=sys.stderr)
 
 
 def release_pendant(client: ApiClient, key: bytes | None) -> None:
