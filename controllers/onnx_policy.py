@@ -230,7 +230,9 @@ TAKEOVER_STEPS = 2
 
 #: A learned step up to this many times what the velocity limit allows per period is scaled
 #: back to it, as the Jacobian controller's steps are; a larger one is a model wrong here.
-STEP_MARGIN = 1.5
+#: Measured (docs/evaluate.md): on task B's cone, where one distal tendon pair carries a
+#: bending at the limit, the shipped models ask 1.4x offline and 1.5-1.8x on the twin.
+STEP_MARGIN = 2.0
 
 #: A learned output this far past the bending limit is scaled back to it, as inverse kinematics
 #: saturates the Jacobian controller at the same limit (a pose at the edge of the reach costs

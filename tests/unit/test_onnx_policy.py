@@ -299,17 +299,17 @@ def test_guard_non_finite_output(tmp_path: Path) -> None:
 def test_guard_step_too_big(tmp_path: Path) -> None:
     ctl = controller(tmp_path, offset=[0, 0, 0, 50000.0, 0, 0])          # room: 22528 / period
     with pytest.raises(ControllerError, match="step of 50000 counts on dist_135 exceeds 22528 "
-                                              "per period by more than 1.5×"):
+                                              "per period by more than 2×"):
         ctl.step(control_input(at_rest(np.zeros(6))))
     assert ctl.guard_trips == 1
 
 
 def test_guard_step_fraction(tmp_path: Path) -> None:
-    model = load(tmp_path, build.hold_model(build.metadata(CTX), offset=[0, 0, 0, 0, 0, 20000.0]))
+    model = load(tmp_path, build.hold_model(build.metadata(CTX), offset=[0, 0, 0, 0, 0, 25000.0]))
     inp = control_input(at_rest(np.zeros(6)))
-    assert LearnedController(model, CTX).step(inp)[5] == 20000.0
+    assert LearnedController(model, CTX).step(inp)[5] == pytest.approx(22528.0)   # 1.1×: scaled
     with pytest.raises(ControllerError, match="on translation exceeds 11264"):
-        LearnedController(model, CTX, max_step_fraction=0.5).step(inp)       # 1.78×
+        LearnedController(model, CTX, max_step_fraction=0.5).step(inp)       # 2.2×
 
 
 def test_guard_scales_a_step_a_little_over_the_velocity_limit_back_to_it(tmp_path: Path) -> None:
