@@ -168,23 +168,25 @@ def test_a_hung_controller_trips_the_inference_deadline_fault(rig, runner) -> No
     assert not rig.robot.streaming
 
 
-def test_a_controller_that_needs_more_cpu_than_its_period_falls_back(rig, runner) -> None:
-    slow = Slow(runner.ctx, busy=True)
+def _move_with_slow(rig, runner: ControllerRunner, busy: bool, duration: float
+                    ) -> tuple[Slow, Motion]:
+    slow = Slow(runner.ctx, busy=busy)
     runner.add(slow)
     assert _wait(rig, runner.request_activate("slow"), 1.0)
-    motion = _move(runner, [1.0, 5.0, 0.0], duration=3.0)
+    motion = _move(runner, [1.0, 5.0, 0.0], duration=duration)
     assert _wait(rig, motion.done, 8.0) and motion.error is None, motion.error
+    return slow, motion
+
+
+def test_a_controller_that_needs_more_cpu_than_its_period_falls_back(rig, runner) -> None:
+    slow, _ = _move_with_slow(rig, runner, busy=True, duration=3.0)
     assert runner.fallbacks[0]["from"] == "slow" and runner.fallbacks[0]["to"] == "jacobian"
     assert "inference deadline" in runner.fallbacks[0]["reason"]
     assert slow.steps == 10                      # exactly LATE_STEPS_FAIL late steps
 
 
 def test_a_controller_kept_waiting_past_its_period_is_not_failed(rig, runner) -> None:
-    slow = Slow(runner.ctx, busy=False)
-    runner.add(slow)
-    assert _wait(rig, runner.request_activate("slow"), 1.0)
-    motion = _move(runner, [1.0, 5.0, 0.0], duration=1.0)
-    assert _wait(rig, motion.done, 8.0) and motion.error is None, motion.error
+    slow, motion = _move_with_slow(rig, runner, busy=False, duration=1.0)
     assert runner.fallbacks == [] and motion.controller == "slow" and slow.steps >= 20
 
 
