@@ -104,22 +104,24 @@ def test_connects_and_streams_40_hz_true_poses(sim: AuroraSim, driver: AuroraDri
 
 def test_async_stream_does_not_block_the_loop(sim: AuroraSim, driver: AuroraDriver) -> None:
     async def main() -> tuple[list[TrackerSample], int]:
+        loop = asyncio.get_running_loop()
         ticks = 0
+        handle: asyncio.Handle | None = None
 
-        async def ticker() -> None:
-            nonlocal ticks
-            while True:
-                ticks += 1
-                await asyncio.sleep(0)
+        def tick() -> None:                  # counts the loop's turns while the stream runs
+            nonlocal ticks, handle
+            ticks += 1
+            handle = loop.call_soon(tick)
 
-        task = asyncio.create_task(ticker())
+        tick()
         got = []
         async for s in driver.poses():
             if s.valid:
                 got.append(s)
             if len(got) == 10:
                 break
-        task.cancel()
+        assert handle is not None
+        handle.cancel()
         return got, ticks
 
     driver.start()

@@ -440,11 +440,17 @@ def test_slow_consumer_is_dropped(sock_path: str, limits: dict[str, int]) -> Non
             assert (await lagging.call("subscribe"))["result"] is True
             conn = await subscribed.get()
             payload = {"blob": "x" * (32 << 10)}
+            loop = asyncio.get_running_loop()
+            left = [10_000]
+
+            def publish() -> None:  # one notification per loop turn: the writer runs between
+                left[0] -= 1
+                if conn.notify("state", payload) and left[0] > 0:
+                    loop.call_soon(publish)
+
             with capture_logs() as logs:
-                for _ in range(10_000):  # the lagging client never reads
-                    if not conn.notify("state", payload):
-                        break
-                    await asyncio.sleep(0)  # let the writer run, as a real publisher would
+                loop.call_soon(publish)  # the lagging client never reads
+                await asyncio.wait_for(asyncio.shield(conn.closed), 10.0)
             assert conn.closed.done()
             assert any(entry["event"] == "dropping slow api client" for entry in logs)
             await lagging.expect_closed()
