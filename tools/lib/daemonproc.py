@@ -46,13 +46,12 @@ def daemon_client(socket_path: str | None, sim: bool, timeout: float = 60.0
                                  "--estop-port", "0"],
                                 cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
                                 preexec_fn=_terminate_with(os.getpid()))
+        done = False
         try:
             client = wait_for_daemon(sock, timeout, alive=lambda: proc.poll() is None)
             with client:
                 yield client
-        except BaseException:
-            _keep_log(log.name)
-            raise
+            done = True
         finally:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
@@ -61,10 +60,12 @@ def daemon_client(socket_path: str | None, sim: bool, timeout: float = 60.0
                 except subprocess.TimeoutExpired:
                     proc.kill()
             log.close()
+            if not done:                # the why is in the log: keep it, with the daemon's end
+                _keep_log(log.name)
 
 
 def _keep_log(path: str) -> None:
-    """A failed tool's private daemon log outlives its temporary folder: the why is in it."""
+    """A failed tool's private daemon log outlives its temporary folder."""
     kept = os.path.join(tempfile.gettempdir(), f"desect-tool-{os.getpid()}-desectd.log")
     with contextlib.suppress(OSError):
         shutil.copyfile(path, kept)
