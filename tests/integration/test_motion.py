@@ -122,12 +122,11 @@ def test_jog_past_the_bending_limit_is_refused_naming_it(rig) -> None:
     assert rig.wait_for(lambda: not rig.robot.axis_moving("prox_0"), cycles=1000)
 
 
-def _bending_net(rig) -> tuple[BendingLimit, list[float]]:
-    """The robot's bending limit and a recorder of the largest bending sent, per cycle."""
+def _bending_limit(rig) -> BendingLimit:
+    """The robot's bending limit, built from its config as the robot builds its own."""
     axes = rig.robot.axes[:6]
-    limit = BendingLimit(RobotGeometry.from_dict(dataclasses.asdict(rig.config.kinematics)),
-                         [a.cfg.counts_per_unit for a in axes], rig.config.safety.max_bend_deg)
-    return limit, [0.0]
+    return BendingLimit(RobotGeometry.from_dict(dataclasses.asdict(rig.config.kinematics)),
+                        [a.cfg.counts_per_unit for a in axes], rig.config.safety.max_bend_deg)
 
 
 def _sent_bend_deg(limit: BendingLimit, rig) -> float:
@@ -141,7 +140,7 @@ def _prox_0_at(limit: BendingLimit, deg: float) -> float:
 
 def test_a_stream_past_the_bending_limit_is_clipped_and_latches_fault(rig) -> None:
     rig.enable()
-    limit, worst = _bending_net(rig)
+    limit, worst = _bending_limit(rig), [0.0]      # the largest bending sent, per cycle
     rig.robot.begin_stream(5.0)
     rig.robot.push_stream([_prox_0_at(limit, 95.0), 0, 0, 0, 0, 0], 0.8)
 
@@ -159,7 +158,7 @@ def test_the_profile_overshooting_a_goal_just_inside_the_bending_limit_is_clippe
     """A stream arriving at speed at 89.95° (a learned controller along the limit) makes the
     tracking profile overshoot by v²/2a (about 1.8° here): clipped, counted, no FAULT."""
     rig.enable()
-    limit, worst = _bending_net(rig)
+    limit, worst = _bending_limit(rig), [0.0]      # the largest bending sent, per cycle
     goal = _prox_0_at(limit, 89.95)
     speed = 0.5 * rig.robot.axes[0].profile.vmax
     rig.robot.begin_stream(5.0)
