@@ -33,6 +33,8 @@ def test_quick_rectangle_with_the_jacobian_on_the_twin(tmp_path: Path) -> None:
     result, = doc["results"]
     assert result["controller"] == "jacobian" and result["task"] == "rectangle"
     assert result["runs"] == 1 and result["failures"] == []
+    assert doc["run_in_s"] == 5.0                            # --quick: a short tendon run-in
+    assert result["run_in"]["seconds"] >= 5.0 and result["run_in"]["slider_travel_mm"] > 0.5
     for metrics in (result, result["truth"]):
         for key in ("rmse_pos_mm", "rmse_ori_deg"):
             assert isinstance(metrics[key], float) and math.isfinite(metrics[key])
@@ -44,7 +46,7 @@ def test_quick_rectangle_with_the_jacobian_on_the_twin(tmp_path: Path) -> None:
     text = md.read_text()
     jacobian = paper.row("rectangle", "jacobian")
     assert jacobian is not None and f"{jacobian.rmse_pos_mm:.2f}" in text
-    assert doc["commit"] in text and "--quick" in text
+    assert doc["commit"] in text and "--quick" in text and "5 s tendon run-in" in text
     assert (figs / "rectangle.png").stat().st_size > 10_000
     assert "figures/rectangle.png" in text
 

@@ -293,3 +293,19 @@ def test_merge_carries_only_the_missing_pairs_marked_and_refuses_another_protoco
     (tmp_path / "bad.json").write_text('{"results": 3}')
     with pytest.raises(merging.MergeError, match="not the JSON of tools/evaluate"):
         merging.load(tmp_path / "bad.json")
+
+
+def test_the_report_says_the_run_in_and_which_carried_rows_lacked_it() -> None:
+    task = tasks.build("rectangle", SPEED, quick=True)
+    run = RunRecord("gru", task, 0, [_record(task.legs[0], [0.2, 0, 0], [0, 0, 0])])
+    ran_in = {"seconds": 121.0, "slider_travel_mm": 140.0}
+    now = _doc([dict(result_entry("gru", "gru", [run]), run_in=ran_in)], "new", run_in_s=120.0)
+    old = dict(result_entry("mpc", "mpc", [run]), run_in=None,
+               carried_from={"command": "tools/evaluate (old)", "created": "then",
+                             "commit": "old"})
+    text = report.render(dict(now, results=[old, *now["results"]]), [task], {}, Path("."))
+    assert "each controller had a 120 s tendon run-in" in text
+    assert "† mpc: carried (`--merge`) from `tools/evaluate (old)` on then, commit `old`, " \
+        "same protocol but without the tendon run-in" in text
+    text = report.render(_doc(now["results"], "new", run_in_s=0.0), [task], {}, Path("."))
+    assert "No tendon run-in" in text

@@ -91,7 +91,7 @@ def render(doc: dict[str, Any], tasks: list[Task], figures: dict[str, Path],
     if doc["quick"]:
         lines += ["**`--quick`**: shortened tasks (see below); not comparable with the paper's "
                   "full paths.", ""]
-    lines += _carried(doc["results"])
+    lines += _carried(doc["results"], bool(doc.get("run_in_s")))
     by_task: dict[str, list[dict[str, Any]]] = {}
     for entry in doc["results"]:
         by_task.setdefault(entry["task"], []).append(entry)
@@ -103,20 +103,34 @@ def render(doc: dict[str, Any], tasks: list[Task], figures: dict[str, Path],
     return "\n".join(lines)
 
 
-def _carried(results: list[dict[str, Any]]) -> list[str]:
-    """Where the rows marked † come from (``--merge``), and that the figures lack them."""
-    origins: dict[tuple[str, str, str], list[str]] = {}
+def _carried(results: list[dict[str, Any]], run_in_now: bool) -> list[str]:
+    """Where the rows marked † come from (``--merge``), and that the figures lack them;
+    a run-in that differs from this run's is said (the merge checks the rest)."""
+    origins: dict[tuple[str, str, str, bool], list[str]] = {}
     for e in results:
         if e.get("carried_from"):
             o = e["carried_from"]
-            names = origins.setdefault((o["command"], o["created"], o["commit"]), [])
+            key = (o["command"], o["created"], o["commit"], bool(e.get("run_in")))
+            names = origins.setdefault(key, [])
             if e["controller"] not in names:
                 names.append(e["controller"])
     lines = []
-    for (command, created, commit), names in origins.items():
+    for (command, created, commit, run_in), names in origins.items():
+        same = "same protocol" if run_in == run_in_now else \
+            ("same protocol but with" if run_in else "same protocol but without") \
+            + " the tendon run-in"
         lines += [f"† {', '.join(names)}: carried (`--merge`) from `{command}` on {created}, "
-                  f"commit `{commit}`, same protocol; not in this run's figures.", ""]
+                  f"commit `{commit}`, {same}; not in this run's figures.", ""]
     return lines
+
+
+def _run_in(doc: dict[str, Any]) -> str:
+    seconds = doc.get("run_in_s") or 0.0
+    if not seconds:
+        return "No tendon run-in before the runs (`--run-in-s 0`)."
+    return (f"Before its first run each controller had a {seconds:.0f} s tendon run-in "
+            "(`--run-in-s`: random motion inside the dome, as `tools/acquire` records; "
+            "docs/evaluate.md).")
 
 
 def _path_tasks(doc: dict[str, Any], tasks: list[Task], by_task: dict[str, list[dict[str, Any]]],
@@ -124,7 +138,8 @@ def _path_tasks(doc: dict[str, Any], tasks: list[Task], by_task: dict[str, list[
     """Tasks A and B: the metrics, then per task our table beside the paper's."""
     lines = [f"Each controller ran each task from the home pose {HOME} mm; status sampled at "
              f"{doc['sample_hz']:.0f} Hz; mean tip speed {doc['speed_mm_s']} mm/s along the "
-             f"task A paths. Paper numbers: {paper.SOURCE}, {paper.MEASURED}.", ""]
+             f"task A paths. {_run_in(doc)} Paper numbers: {paper.SOURCE}, {paper.MEASURED}.",
+             ""]
     lines += ["## Metrics", "", inspect.cleandoc(metrics.__doc__ or "").split("\n\n", 1)[1], "",
               "Cells are **MAE \\| STD**. Rows: *tracker* = against the (simulated) Aurora's "
               "pose, as the paper measured; *truth* = against the twin's true tip pose (sim "

@@ -24,6 +24,7 @@ import numpy as np
 
 from controllers.kinematics import FloatArray, matrix_to_quaternion, quaternion_to_matrix, so3_log
 from daemon.client import ApiClient, ApiError
+from tools.lib.evaluation import run_in
 from tools.lib.evaluation.tasks import HOME, Leg, Task
 
 SAMPLE_HZ = 20.0
@@ -156,6 +157,15 @@ class Runner:
                             for f in self.client.call("status")["controller"].get("fallbacks", [])
                             if f["time"] >= wall_start]
         return record
+
+    def run_in(self, seconds: float) -> dict[str, Any]:
+        """The tendon run-in (:mod:`tools.lib.evaluation.run_in`) that precedes a controller's
+        runs; one that ends in a fault is recovered like a run and says so (``failure``)."""
+        try:
+            return run_in.run_in(self.client, self.motion, seconds)
+        except ApiError as exc:
+            return {"seconds": 0.0, "slider_travel_mm": 0.0,
+                    "failure": self.recover_after(exc.message)}
 
     def recover_after(self, why: str) -> str:
         """Back to ENABLED if the robot left it; ``why`` with the faults that made it leave."""
