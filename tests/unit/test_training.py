@@ -223,7 +223,8 @@ def test_onnx_round_trip(kind: str, ds: Dataset, dataset_path: Path, split: Spli
     cfg = TrainConfig(epochs=2)
     model, result = train_model(kind, hidden=16, layers=2, split=split, cfg=cfg,
                                 counts_per_unit=CPU, progress=False)
-    meta = build_metadata(model, ds, dataset_path, split, cfg, result, CTX.geometry.to_dict())
+    meta = build_metadata(model, ds, dataset_path, split, cfg, result, CTX.geometry.to_dict(),
+                          {"seconds": 0.07, "estimated": True})
     path = tmp_path / f"{kind}.onnx"
     export_onnx(model, path, meta, probe_batch(split))
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"{kind}.onnx"]   # no external data
@@ -234,6 +235,7 @@ def test_onnx_round_trip(kind: str, ds: Dataset, dataset_path: Path, split: Spli
     assert stored["kind"] == kind and stored["dataset_sha256"] == ds.sha256
     assert stored["normalisation"] == model.norm.to_dict()
     assert stored["sample_period_s"] == pytest.approx(1.0 / RATE_HZ)
+    assert stored["pose_delay"] == {"seconds": 0.07, "estimated": True}
     assert len(stored["validation"]["val_mae_units"]) == len(KINEMATIC_AXES)
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == [INPUT_NAME]
@@ -262,6 +264,9 @@ def test_cli_end_to_end(dataset_path: Path, tmp_path: Path,
     assert sorted(p.name for p in out.iterdir()) == ["tiny-loss.png", "tiny.md", "tiny.onnx"]
     card = (out / "tiny.md").read_text()
     assert "tools/train --data" in card and load(dataset_path).sha256 in card
+    # no latency in this recording, but the twin's backlash makes the slow tip trail the
+    # commands, and the estimate includes that (tools/lib/training/latency.py)
+    assert "ms later, the tracked pose's lag behind the commands (estimated from the data" in card
     assert (out / "tiny-loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "tiny.onnx" in capsys.readouterr().out
 
@@ -288,6 +293,15 @@ def test_corrupt_dataset_exits_2_and_writes_nothing(tmp_path: Path) -> None:
     assert proc.returncode == 2, proc.stderr
     assert "not a readable dataset" in proc.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize("value", ["-0.01", "0.3", "soon"])
+def test_a_pose_delay_out_of_range_is_a_usage_error(value: str, dataset_path: Path,
+                                                   tmp_path: Path) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--data", str(dataset_path), "--out", str(tmp_path / "out"),
+                  "--pose-delay-s", value])
+    assert exc.value.code == 2 and not (tmp_path / "out").exists()
 
 
 def test_dataset_too_short_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

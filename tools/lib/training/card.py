@@ -42,6 +42,7 @@ def model_card(meta: dict[str, Any], onnx_name: str, dataset_path: str,
         f"- samples: {meta['dataset_samples']} at {1.0 / meta['sample_period_s']:g} Hz "
         f"(period {meta['sample_period_s']:g} s)",
         f"- twin params hash: `{meta['twin_params_hash'] or 'n/a'}`",
+        _pose_delay_line(meta.get("pose_delay")),
         f"- split (contiguous sample blocks, train/val/test): {meta['split_blocks']}; "
         f"windows {v['train_samples']} / {v['val_samples']} / {v['test_samples']}",
         "",
@@ -85,3 +86,11 @@ def model_card(meta: dict[str, Any], onnx_name: str, dataset_path: str,
 def write_model_card(path: str | Path, meta: dict[str, Any], onnx_name: str,
                      dataset_path: str, command_line: str) -> None:
     Path(path).write_text(model_card(meta, onnx_name, dataset_path, command_line))
+
+
+def _pose_delay_line(delay: dict[str, Any] | None) -> str:
+    if not delay or not delay["seconds"]:
+        return "- each command paired with the pose of its own sample (no pose delay)"
+    how = "estimated from the data" if delay["estimated"] else "given (--pose-delay-s)"
+    return (f"- each command paired with the pose {1000 * delay['seconds']:.0f} ms later, the "
+            f"tracked pose's lag behind the commands ({how}; tools/lib/training/latency.py)")

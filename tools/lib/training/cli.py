@@ -21,6 +21,7 @@ from tools.lib.training.ablation import markdown_table, run_ablation, write_abla
 from tools.lib.training.card import write_model_card
 from tools.lib.training.data import Split, dataset_windows, split_blocks, truncate
 from tools.lib.training.export import build_metadata, export_onnx, probe_batch
+from tools.lib.training.latency import MAX_DELAY_S, estimate_pose_delay, with_pose_delay
 from tools.lib.training.loop import TrainConfig, train_model
 from tools.lib.training.plotting import loss_curve
 from tools.lib.toolenv import ROOT
@@ -46,6 +47,13 @@ def _float_at_least(low: float, strict: bool) -> Callable[[str], float]:
             raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {low:g}")
         return value
     return parse
+
+
+def _pose_delay(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= MAX_DELAY_S:
+        raise argparse.ArgumentTypeError(f"must be in [0, {MAX_DELAY_S:g}] s")
+    return value
 
 
 def _name(text: str) -> str:
@@ -80,6 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--history-noise", type=_float_at_least(0.0, strict=False), default=1.0,
                    help="scale of the command-history perturbation for closed-loop robustness "
                         "(0 = the paper's plain teacher forcing; see docs/controllers.md)")
+    p.add_argument("--pose-delay-s", type=_pose_delay, default=None,
+                   help="pair each command with the tracked pose this much later (default: "
+                        "the lag estimated from the data; 0 = the pose of the same sample, as "
+                        "the paper; see tools/lib/training/latency.py)")
     p.add_argument("--weight-decay", type=_float_at_least(0.0, strict=False), default=1e-5,
                    help="Adam L2 penalty")
     p.add_argument("--seed", type=int, default=0)
@@ -109,7 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         ds = truncate(load(args.data), args.max_samples)
         ctx = ControlContext.from_config(load_config(args.config))
-        split = split_blocks(dataset_windows(ds, ctx), len(ds))
+        estimated = args.pose_delay_s is None
+        delay = estimate_pose_delay(ds, ctx) if estimated else args.pose_delay_s
+        args.pose_delay = {"seconds": delay, "estimated": estimated}
+        split = split_blocks(dataset_windows(with_pose_delay(ds, delay), ctx), len(ds))
     except ValueError as exc:
         return _fail(str(exc))
     out = Path(args.out)
@@ -124,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
                       history_noise=args.history_noise)
     sizes = split.sizes()
     print(f"{args.data}: {len(ds)} samples, windows train/val/test {sizes['train']}/"
-          f"{sizes['val']}/{sizes['test']}, torch threads {torch.get_num_threads()}")
+          f"{sizes['val']}/{sizes['test']}, pose delay {1000 * delay:.0f} ms"
+          f"{' (estimated)' if estimated else ''}, torch threads {torch.get_num_threads()}")
     if args.ablation:
         return _ablation(args, ds, split, cfg, argv)
     command = shlex.join([PROG, *argv])
@@ -144,7 +160,8 @@ def _train_one(args: argparse.Namespace, kind: str, ds: Dataset, split: Split,
     model, result = train_model(kind, args.hidden, args.layers, split, cfg,
                                 np.asarray(ds.meta["counts_per_unit"]),
                                 progress=not args.no_progress)
-    meta = build_metadata(model, ds, args.data, split, cfg, result, ctx.geometry.to_dict())
+    meta = build_metadata(model, ds, args.data, split, cfg, result, ctx.geometry.to_dict(),
+                          args.pose_delay)
     stem = _stem(args, kind)
     onnx_path = out / f"{stem}.onnx"
     export_onnx(model, onnx_path, meta, probe_batch(split))

@@ -69,9 +69,10 @@ def validation_summary(model: Controller, split: Split, counts_per_unit: list[fl
 
 
 def build_metadata(model: Controller, ds: Dataset, dataset_path: str | Path, split: Split,
-                   cfg: TrainConfig, result: TrainResult, geometry: dict[str, float]
-                   ) -> dict[str, Any]:
-    """Everything learned_io requires plus what the model card and a later audit need."""
+                   cfg: TrainConfig, result: TrainResult, geometry: dict[str, float],
+                   pose_delay: dict[str, Any]) -> dict[str, Any]:
+    """Everything learned_io requires plus what the model card and a later audit need;
+    ``pose_delay`` = {"seconds", "estimated"} (:mod:`tools.lib.training.latency`)."""
     counts_per_unit = [float(c) for c in ds.meta["counts_per_unit"]]
     meta = {
         "format_version": FORMAT_VERSION, "kind": model.kind,
@@ -83,7 +84,7 @@ def build_metadata(model: Controller, ds: Dataset, dataset_path: str | Path, spl
         "units": list(AXIS_UNITS), "normalisation": model.norm.to_dict(),
         "dataset_sha256": ds.sha256, "dataset_file": Path(dataset_path).name,
         "dataset_samples": len(ds), "twin_params_hash": str(ds.meta.get("twin_params_hash", "")),
-        "split_blocks": [list(b) for b in split.blocks],
+        "split_blocks": [list(b) for b in split.blocks], "pose_delay": dict(pose_delay),
         "code_version": code_version(), "hidden": model.hidden, "layers": model.layers,
         "training": {"epochs_max": cfg.epochs, "patience": cfg.patience, "batch": cfg.batch,
                      "lr": cfg.lr, "weight_decay": cfg.weight_decay, "seed": cfg.seed,
