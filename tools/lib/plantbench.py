@@ -1,0 +1,131 @@
+"""Learned controllers in closed loop on the twin's plant, without the daemon
+(``tools/bench plant``): the evaluation's task paths in seconds instead of its minutes.
+
+Why: ``tools/evaluate`` runs in real time through the daemon, ~25 min per model for five
+runs of the three tasks on the 2-core VM, while one training's closed-loop error moves by
+~0.1 mm with its seed alone (docs/controllers.md): a model has to be judged in the loop, not
+by its validation MAE. This bench steps :class:`hal.sim.twin.Twin` directly, with the
+daemon's own controller class and the evaluation's own task paths and metrics:
+
+* the tendons are run in first with the excitation of ``tools/evaluate --run-in-s``, then
+  the twin is brought home;
+* per leg the robot is brought to the nominal counts of the leg's first pose in 5 s, the
+  controller is reset there, and each controller period its command is reached linearly over
+  the period (the drives' profile, without their ~25 ms of following lag);
+* the error is the twin's registered pose (what the Aurora is placed to see) against the
+  reference, ten times per period, from the first point sent to the reference's end.
+
+Left out, so these are not the evaluation's numbers: the drives' lag, the tracker's latency,
+noise and field distortion (the daemon's runs read ~0.1–0.3 mm apart, mostly along Y), the
+daemon's timing. Deterministic: the same model gives the same numbers.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controllers.base import ControlContext, ControlInput
+from controllers.kinematics import quaternion_to_matrix
+from controllers.learned_io import nominal_counts
+from controllers.onnx_policy import LearnedController, load_model
+from controllers.trajectory import CountsPath
+from daemon.config import load_config
+from hal.sim.twin import Twin, TwinParams
+from safety.workspace import Dome
+from tools.lib.evaluation.metrics import Errors, pose_errors, summarize
+from tools.lib.evaluation.run_in import RUN_IN_SPACE
+from tools.lib.evaluation.tasks import Task, build
+from tools.lib.excitation import Excitation
+from tools.lib.toolenv import ROOT
+
+SUBSTEPS = 10                  # plant steps (and error samples) per controller period
+MOVE_S = 5.0                   # to a leg's first pose
+HISTORY_ROWS = 64
+
+
+class Plant:
+    """The twin with the command it was last given."""
+
+    def __init__(self, twin: Twin) -> None:
+        self.twin = twin
+        self.counts = np.zeros(6)
+
+    def ramp(self, target: np.ndarray, seconds: float, dt: float) -> None:
+        """Linearly to ``target`` over ``seconds`` in steps of ``dt``."""
+        start, n = self.counts, max(1, int(round(seconds / dt)))
+        for i in range(1, n + 1):
+            self.twin.step(start + (target - start) * i / n, dt)
+        self.counts = np.asarray(target, dtype=float)
+
+
+def run_in(plant: Plant, ctx: ControlContext, dome: Dome, seconds: float, seed: int = 0,
+           dt: float = 0.01) -> float:
+    """``seconds`` of the run-in's excitation, then home; the mean slider travel (mm)."""
+    points, times = Excitation(ctx, dome, seed, RUN_IN_SPACE).chunk(plant.counts, seconds)
+    path = CountsPath(0.0, np.concatenate([[0.0], times]), np.vstack([plant.counts, points]))
+    travel = np.abs(np.diff(np.vstack([plant.counts, points])[:, :4], axis=0)).sum(axis=0)
+    for t in np.arange(dt, times[-1] + dt / 2, dt):
+        plant.twin.step(path.counts(float(t)), dt)
+    plant.counts = points[-1]
+    plant.ramp(np.zeros(6), MOVE_S, 0.1)
+    return float(np.mean(travel / ctx.counts_per_unit[:4]))
+
+
+def track(controller: LearnedController, plant: Plant, ctx: ControlContext, task: Task
+          ) -> Errors:
+    """The task's legs in closed loop; errors vs the twin's registered pose."""
+    period = controller.period_s
+    parts = []
+    for leg in task.legs:
+        reference = leg.reference(0.0)
+        start = nominal_counts(leg.positions[:1], leg.rotations[:1], ctx.geometry,
+                               ctx.counts_per_unit, ctx.joint_limits)[0]
+        plant.ramp(start, MOVE_S, period)
+        history = np.tile(plant.counts, (HISTORY_ROWS, 1))
+        controller.reset(ControlInput(0.0, reference, history[-1], history, period))
+        times, measured_p, measured_R = [], [], []
+        for k in range(int(np.ceil(leg.times[-1] / period))):
+            t = k * period
+            u = controller.step(ControlInput(t, reference, history[-1], history, period))
+            for j in range(1, SUBSTEPS + 1):
+                p, q = plant.twin.step(history[-1] + (u - history[-1]) * j / SUBSTEPS,
+                                       period / SUBSTEPS)
+                times.append(t + j * period / SUBSTEPS)
+                measured_p.append(p)
+                measured_R.append(quaternion_to_matrix(q))
+            plant.counts = u
+            history = np.vstack([history[1:], u])
+        keep = np.array(times) >= leg.times[0]
+        poses = [reference.pose(float(t)) for t in np.array(times)[keep]]
+        parts.append(pose_errors(np.array([p for p, _ in poses]),
+                                 np.array([R for _, R in poses]),
+                                 np.array(measured_p)[keep], np.array(measured_R)[keep]))
+    return Errors.concat(parts)
+
+
+def run_plant_bench(models: list[Path], task_names: list[str], run_in_s: float,
+                    speed_mm_s: float = 4.0, quick: bool = False, seed: int = 0
+                    ) -> dict[str, Any]:
+    """Flat results: ``plant_{model}_{task}_{rmse_pos_mm,rmse_ori_deg}`` per model and task,
+    each model on a fresh twin (config/sim.toml's seed) run in once; ``quick``: the
+    evaluation's ``--quick`` paths."""
+    tasks = [build(name, speed_mm_s, quick) for name in task_names]   # ValueError: unknown
+    config = load_config(ROOT / "config" / "sim.toml")
+    ctx = ControlContext.from_config(config)
+    dome = Dome(config.safety.dome_radius_mm, config.safety.dome_height_mm)
+    results: dict[str, Any] = {"plant_run_in_s": run_in_s, "plant_speed_mm_s": speed_mm_s,
+                               "plant_quick": int(quick)}
+    for path in models:
+        controller = LearnedController(load_model(path, ctx), ctx)
+        plant = Plant(Twin(TwinParams.from_toml(), config.sim.seed))
+        if run_in_s > 0:
+            results[f"plant_{path.stem}_run_in_travel_mm"] = round(
+                run_in(plant, ctx, dome, run_in_s, seed), 1)
+        for task in tasks:
+            metrics = summarize(track(controller, plant, ctx, task))
+            for key in ("rmse_pos_mm", "rmse_ori_deg"):
+                results[f"plant_{path.stem}_{task.name}_{key}"] = metrics[key]
+    return results
