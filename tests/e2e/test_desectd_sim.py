@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 
 import pytest
 
@@ -40,7 +41,13 @@ def test_status_has_the_contract_fields(daemon_sim) -> None:
     live = s["safety"]["liveness"]
     assert set(live) == {"cycle", "tracker", "controller"} | {f"can.node{n}" for n in range(1, 8)}
     assert all(src["reaction"] for src in live.values())
-    assert all(src["alive"] for name, src in live.items() if name != "tracker")  # may connect
+
+    def dead() -> dict:                                   # the tracker may still connect
+        return {n: src for n, src in live.items() if n != "tracker" and not src["alive"]}
+    deadline = time.monotonic() + 10.0                    # a slow host's first beats are late
+    while dead() and time.monotonic() < deadline:
+        live = daemon_sim.call("status")["safety"]["liveness"]
+    assert not dead(), dead()
 
 
 def test_desectctl_reset_enable_jog_disable(daemon_sim) -> None:

@@ -42,9 +42,9 @@ def test_the_master_moves_the_tip_scaled_and_clutch_freezes_it(enabled) -> None:
     moved = np.array(clutched["teleop"]["desired"]["position"]) - p0
     np.testing.assert_allclose(moved, [0.0, 6.0, 6.0], atol=0.3)    # 0.3 × (20 mm away, up)
     d.call("teleop.scale", {"scale": 0.5})                # fine while clutched
-    held = _wait(d, lambda s: True)
-    true_tip = np.array(held["sim"]["true_tip_pose"]["position"])
-    assert np.linalg.norm(true_tip - (p0 + moved)) < 3.0  # the robot went there (open loop)
+    target = p0 + moved                                   # the robot goes there (open loop;
+    _wait(d, lambda s: np.linalg.norm(                    # a slow host lags, it gets there)
+        np.array(s["sim"]["true_tip_pose"]["position"]) - target) < 3.0)
     stopped = d.call("teleop.stop")
     assert not stopped["running"] and stopped["ended"] == "teleop.stop"
     after = d.call("status")
