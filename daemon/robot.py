@@ -584,11 +584,20 @@ class Robot:
 
     def _causes_gone(self, now: float) -> list[str]:
         silent = {self._node_sources[s.name].node_id for s in self.liveness.stale("can.", now)}
+        # A node cut off the bus heard no heartbeat of ours either: its consumer timeout
+        # (0x1016) can still run out after it is back, and then it leaves OPERATIONAL. Wait
+        # that out, or the reset passes and the next enable faults on its missing TPDOs.
+        consumer_ms = self.config.bus.consumer_heartbeat_ms
+        settling = {self._node_sources[s.name].node_id
+                    for s in self.liveness.back_within("can.", consumer_ms / 1000.0, now)}
         causes = []
         for axis in self.axes:
             d = axis.drive
             if d.node_id in silent:
                 causes.append(f"node {d.node_id} ({d.cfg.name}) is silent")
+            elif d.node_id in settling:
+                causes.append(f"node {d.node_id} ({d.cfg.name}) is back: waiting out its "
+                              f"heartbeat consumer time ({consumer_ms} ms)")
             elif decode(d.statusword) in (State.FAULT, State.FAULT_REACTION_ACTIVE):
                 causes.append(f"node {d.node_id} ({d.cfg.name}) is still in FAULT")
             elif axis.stale_cycles > 0:

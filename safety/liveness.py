@@ -22,6 +22,7 @@ class Source:
     last_seen: Callable[[], float | None]      # monotonic time, None = never heard
     since: float = field(default_factory=time.monotonic)   # grace from registration
     expired: bool = False
+    back_at: float | None = None               # when it last came back from being stale
 
     def age(self, now: float) -> float:
         last = self.last_seen()
@@ -55,6 +56,8 @@ class Liveness:
             stale = src.age(now) > src.deadline_s
             if stale and not src.expired:
                 newly.append(src)
+            elif src.expired and not stale:
+                src.back_at = now
             src.expired = stale
         return newly
 
@@ -63,6 +66,13 @@ class Liveness:
         now = time.monotonic() if now is None else now
         return [s for s in self._sources.values()
                 if s.name.startswith(prefix) and s.age(now) > s.deadline_s]
+
+    def back_within(self, prefix: str, window_s: float, now: float | None = None) -> list[Source]:
+        """Sources that came back from being stale less than ``window_s`` ago: what the
+        silence set off at the other end (a drive's own consumer timeout) may still happen."""
+        now = time.monotonic() if now is None else now
+        return [s for s in self._sources.values() if s.name.startswith(prefix)
+                and s.back_at is not None and now - s.back_at < window_s]
 
     def status(self, now: float | None = None) -> dict[str, dict[str, Any]]:
         now = time.monotonic() if now is None else now

@@ -45,11 +45,18 @@ def test_silent_node_faults_within_its_heartbeat_timeout(rig) -> None:
     assert rig.wait_for(lambda: bool(rig.robot.reset_blockers), cycles=50), rig.robot.snapshot()
     assert any("node 5" in b for b in rig.robot.reset_blockers), rig.robot.reset_blockers
     rig.robot.cancel_reset()
+    cleared = time.monotonic()
     rig.sim.clear()
     rig.robot.request_reset()
+    # Back on the bus, the node's own consumer timeout may still run out (it heard no
+    # heartbeat of ours either): the reset waits that out instead of passing at once.
+    assert rig.wait_for(lambda: any("node 5" in b and "is back" in b
+                                    for b in rig.robot.reset_blockers), cycles=500), (
+        rig.robot.reset_blockers)
     assert rig.wait_for(lambda: rig.state() is RobotState.DISABLED, cycles=2000), (
         rig.robot.reset_blockers, rig.robot.snapshot()["faults"], rig.cycle.alive, rig.cycle.error,
         {n: (d.state.value, d.nmt_state, d.silent) for n, d in rig.sim.drives.items()})
+    assert time.monotonic() - cleared >= rig.config.bus.consumer_heartbeat_ms / 1000.0
     rig.robot.enable()
     assert rig.wait_for(lambda: rig.state() is RobotState.ENABLED)
 

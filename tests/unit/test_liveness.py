@@ -37,3 +37,17 @@ def test_status_and_duplicates() -> None:
     assert live.stale("pendant", now=2.0) == []
     with pytest.raises(ValueError):
         live.register("can.node1", 1.0, "x", lambda: None)
+
+
+def test_a_source_that_came_back_is_settling_for_the_window_asked() -> None:
+    seen = {"t": 0.0}
+    live = Liveness()
+    live.register("can.node5", 0.1, "FAULT", lambda: seen["t"])
+    live.register("can.node6", 0.1, "FAULT", lambda: 10.0)
+    assert live.check(now=0.2)[0].name == "can.node5"
+    assert live.back_within("can.", 0.4, now=0.2) == []       # still stale, not back
+    seen["t"] = 0.25
+    live.check(now=0.3)                                       # heard again
+    assert [s.name for s in live.back_within("can.", 0.4, now=0.6)] == ["can.node5"]
+    assert live.back_within("can.", 0.4, now=0.71) == []      # the window is over
+    assert live.back_within("pendant", 0.4, now=0.6) == []
