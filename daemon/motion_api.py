@@ -36,6 +36,7 @@ ERR_MOTION = -32006        # the motion started but ended in an error (fallback 
 ERR_MODEL = -32007         # a model file was rejected
 LEAD_S = 0.04              # a motion starts this long after the request (a tick or two)
 MAX_DURATION_S = 600.0
+TRACKER_GRACE_S = 0.5      # an outcome waits this long for a valid frame (a dropout, a late one)
 
 Waiter = Callable[[Callable[[], bool], float], Awaitable[bool]]
 
@@ -81,11 +82,13 @@ def pose_dict(p: FloatArray, R: FloatArray) -> dict[str, list[float]]:
 class MotionApi:
     def __init__(self, robot: Robot, runner: ControllerRunner, ctx: ControlContext, dome: Dome,
                  bending: BendingLimit, wait: Waiter, settle_s: float, feedback_kinds: set[str],
-                 tracker_pose: Callable[[], Any]) -> None:
+                 tracker_pose: Callable[[], Any] | None) -> None:
+        """``tracker_pose`` is None without a tracker (then there is nothing to wait for)."""
         self.robot, self.runner, self.ctx, self.dome, self.bending = robot, runner, ctx, dome, bending
         self._wait, self.settle_s = wait, settle_s
         self._feedback_kinds = feedback_kinds
-        self._tracker_pose = tracker_pose
+        self._tracker_pose = tracker_pose or (lambda: None)
+        self._has_tracker = tracker_pose is not None
 
     def register(self, api: ApiServer) -> None:
         for name in ("move_to", "track", "move_counts", "stop_motion", "controller.list",
@@ -123,7 +126,12 @@ class MotionApi:
         return {"controller": motion.controller, "steps": motion.steps,
                 "duration_s": round((motion.finished or time.monotonic()) - motion.started, 3)}
 
-    def _outcome(self, target_p: FloatArray, target_R: FloatArray) -> dict[str, Any]:
+    async def _outcome(self, target_p: FloatArray, target_R: FloatArray) -> dict[str, Any]:
+        """How well the motion ended: the command's nominal tip and the tracker's tip vs the
+        target. The tracker's error is None only when no valid frame comes within
+        TRACKER_GRACE_S: one late or missing frame at the end should not hide the answer."""
+        if self._has_tracker:
+            await self._wait(lambda: self._tracker_pose() is not None, TRACKER_GRACE_S)
         goals, _ = self.robot.kinematic_commands()
         ctx = self.ctx
         p, R = fk(counts_to_joints(np.asarray(goals), ctx.geometry, ctx.counts_per_unit),
@@ -153,7 +161,7 @@ class MotionApi:
         motion = Motion(label, reference=reference, settle_s=self.settle_s)
         result = await self._run(motion, reference.end_time - time.monotonic() + self.settle_s + 3.0)
         end_p, end_R = reference.pose(reference.end_time)
-        return {**result, **self._outcome(end_p, end_R),
+        return {**result, **await self._outcome(end_p, end_R),
                 "peak_speed_fraction": round(pre.peak_speed_fraction, 3)}
 
     # ----------------------------------------------------------------- methods

@@ -482,7 +482,7 @@ class Daemon:
             motion = MotionApi(self._robot(), self.runner, ctx, dome,
                                BendingLimit(ctx.geometry, ctx.counts_per_unit, safety.max_bend_deg),
                                self._wait, self.config.controllers.move_settle_s, FEEDBACK_KINDS,
-                               self._tracker_pose)
+                               self._tracker_pose if self.tracker is not None else None)
             motion.register(api)
             self.teleop = TeleopApi(self.config, self._robot(), self.runner, dome,
                                     motion.start_pose)
