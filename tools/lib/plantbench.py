@@ -36,7 +36,7 @@ from daemon.config import load_config
 from hal.sim.twin import Twin, TwinParams
 from safety.workspace import Dome
 from tools.lib.evaluation.metrics import Errors, pose_errors, summarize
-from tools.lib.evaluation.run_in import RUN_IN_SPACE
+from tools.lib.evaluation.run_in import RUN_IN_SPACE, slider_travel_mm
 from tools.lib.evaluation.tasks import Task, build
 from tools.lib.excitation import Excitation
 from tools.lib.toolenv import ROOT
@@ -66,12 +66,12 @@ def run_in(plant: Plant, ctx: ControlContext, dome: Dome, seconds: float, seed: 
     """``seconds`` of the run-in's excitation, then home; the mean slider travel (mm)."""
     points, times = Excitation(ctx, dome, seed, RUN_IN_SPACE).chunk(plant.counts, seconds)
     path = CountsPath(0.0, np.concatenate([[0.0], times]), np.vstack([plant.counts, points]))
-    travel = np.abs(np.diff(np.vstack([plant.counts, points])[:, :4], axis=0)).sum(axis=0)
+    travel = slider_travel_mm(plant.counts, points, ctx.counts_per_unit)
     for t in np.arange(dt, times[-1] + dt / 2, dt):
         plant.twin.step(path.counts(float(t)), dt)
     plant.counts = points[-1]
     plant.ramp(np.zeros(6), MOVE_S, 0.1)
-    return float(np.mean(travel / ctx.counts_per_unit[:4]))
+    return travel
 
 
 def track(controller: LearnedController, plant: Plant, ctx: ControlContext, task: Task

@@ -45,6 +45,12 @@ def run_in(client: ApiClient, motion: ApiClient, seconds: float, seed: int = 0
     points, times = np.vstack([points, here]), np.append(times, times[-1] + max(1.0, home_s))
     motion.call("move_counts", {"waypoints": points.round().tolist(), "times": times.tolist()},
                 timeout=float(times[-1]) + 15.0)
-    path = np.vstack([here, points])[:, :SLIDERS] / ctx.counts_per_unit[:SLIDERS]
-    travel = float(np.abs(np.diff(path, axis=0)).sum(axis=0).mean())
+    travel = slider_travel_mm(here, points, ctx.counts_per_unit)
     return {"seconds": round(float(times[-1]), 1), "slider_travel_mm": round(travel, 1)}
+
+
+def slider_travel_mm(start: np.ndarray, points: np.ndarray, counts_per_unit: np.ndarray) -> float:
+    """Mean travel of the tendon sliders along ``start`` → ``points`` (mm): how much use
+    the run-in gave the tendons, reported beside its duration."""
+    path = np.vstack([start, points])[:, :SLIDERS] / counts_per_unit[:SLIDERS]
+    return float(np.abs(np.diff(path, axis=0)).sum(axis=0).mean())
