@@ -71,3 +71,39 @@ def test_the_re_paired_recording_holds_the_pose_that_followed_each_command() -> 
     assert np.all(np.isnan(a["tracker_position"][~ok]))
     assert with_pose_delay(lagged, 0.0) is lagged
     assert np.array_equal(a["commanded_counts"], lagged.arrays["commanded_counts"])
+
+
+def _played(counts: np.ndarray, width: float) -> np.ndarray:
+    """Each axis through a play (backlash) of ``width`` counts: the output moves only once
+    the input has taken up the gap, so it lags by width / speed."""
+    out = counts.copy()
+    for k in range(1, len(counts)):
+        out[k] = np.clip(out[k - 1], counts[k] - width / 2, counts[k] + width / 2)
+    return out
+
+
+def test_the_plays_speed_dependent_lag_is_not_taken_for_latency() -> None:
+    """A recording at several speeds through a play: the whole recording's best shift grows
+    with the play, the estimate stays at the constant latency."""
+    lag_s, n = 0.04, 1600
+    t = np.arange(n) / RATE_HZ
+    rate = np.repeat([0.25, 0.5, 1.0, 2.0], n // 4) * 2.0 * np.pi / 8.0   # rad/s, in blocks
+    fine = np.arange(0.0, t[-1] + 1.0, 0.001)
+    phase = np.interp(fine, t, np.cumsum(rate) / RATE_HZ)
+    bend = np.radians(40.0)
+    q = np.stack([bend * np.cos(phase), bend * np.sin(phase), 0.5 * bend * np.sin(phase),
+                  0.5 * bend * np.cos(phase), np.zeros_like(phase), np.full_like(phase, 10.0)], 1)
+    counts_fine = np.array([joints_to_counts(row, CTX.geometry, CTX.counts_per_unit) for row in q])
+    played = _played(counts_fine, width=0.02 * np.ptp(counts_fine[:, 0]))
+    commanded = counts_fine[np.searchsorted(fine, t)]
+    seen = played[np.searchsorted(fine, t - lag_s).clip(0)]
+    poses = [fk(counts_to_joints(u, CTX.geometry, CTX.counts_per_unit), CTX.geometry) for u in seen]
+    position = np.array([p for p, _ in poses])
+    arrays = {"t_s": t, "commanded_counts": commanded, "measured_counts": commanded,
+              "tracker_valid": np.ones(n, dtype=bool), "tracker_position": position,
+              "tracker_quaternion": np.array([matrix_to_quaternion(R) for _, R in poses]),
+              "true_position": position.copy(), "in_dome": np.ones(n, dtype=bool),
+              "usable": np.ones(n, dtype=bool)}
+    arrays["true_quaternion"] = arrays["tracker_quaternion"].copy()
+    recording = Dataset(arrays, {"rate_hz": RATE_HZ}, "sha")
+    assert estimate_pose_delay(recording, CTX) == pytest.approx(lag_s, abs=2 * STEP_S)

@@ -5,13 +5,17 @@ Why: a sample of ``tools/acquire`` pairs the counts the daemon had commanded at 
 with the Aurora's latest pose, which shows the tip as it was tens of milliseconds earlier
 (the drives follow their command, the tracker measures at 40 Hz and its frame then crosses
 the serial line). Trained on those pairs, a model learns to command ahead of the pose it is
-asked for by the recording's tip speed times that lag: on the twin's dataset the lag is
-75 ms at a median tip speed of 11 mm/s, and in the closed loop the GRU's tip led the nested
-rectangle's reference by up to ~0.8 mm while moving (docs/controllers.md).
+asked for by the recording's tip speed times that lag: paired as recorded, the GRU's tip
+led the nested rectangle's reference on the twin by up to ~0.8 mm while moving
+(docs/controllers.md). On the twin's dataset the estimate below is 45 ms (the tracker's
+30 ms behind the truth plus its 40 Hz frame hold; the drives' ~25 ms of following is
+mostly inside the 100 ms command steps).
 
 The lag is estimated from the recording itself: the shift ``D`` for which the nominal model's
 tip at the commanded counts best matches the tracked position ``D`` later, over the samples
-in motion, after removing the mean offset (the nominal model's static error is not a lag).
+in motion, after removing the mean offset (the nominal model's static error is not a lag),
+found per speed band and reduced to its speed-independent part (the play's apparent lag
+falls with speed, a latency does not: :func:`estimate_pose_delay`).
 The pose at ``t + D`` is interpolated between the two samples around it (positions linearly,
 orientations by normalised quaternion interpolation); it is valid only where both are.
 """
@@ -28,29 +32,48 @@ MAX_DELAY_S = 0.25
 STEP_S = 0.005
 MOVING_MM_S = 5.0              # tip speed (nominal model) above which a sample counts as moving
 MIN_MOVING = 50                # fewer moving samples: no estimate (0 s)
+SPEED_BINS = 5                 # speed quantile bins for separating latency from play
+MIN_INVERSE_SPEED_SPREAD = 1e-3   # s/mm across the bins, below which the speeds are one
 
 
 def estimate_pose_delay(ds: Dataset, ctx: ControlContext) -> float:
-    """The lag D (s, a multiple of ``STEP_S`` in [0, MAX_DELAY_S]) of the tracked position
-    behind the nominal tip of the commanded counts; 0 when the recording barely moves."""
+    """The constant lag L (s, a multiple of ``STEP_S`` in [0, MAX_DELAY_S]) of the tracked
+    position behind the nominal tip of the commanded counts; 0 when the recording barely moves.
+
+    The best shift is found in ``SPEED_BINS`` bins of tip speed and fitted as D(v) = L + b/v:
+    the tendons' play is taken up in a time that shrinks with speed (width / speed), the
+    drives' and the tracker's latency does not. The whole recording's best shift would
+    mix both (70 ms on the twin's dataset, whose latency part is ~45 ms), and a model
+    paired that late learns to lag on fast, turning paths (docs/controllers.md).
+    """
     t = ds.arrays["t_s"]
-    tip = np.array([fk(counts_to_joints(u, ctx.geometry, ctx.counts_per_unit), ctx.geometry)[0]
-                    for u in ds.arrays["commanded_counts"]])
     if len(t) < 3:
         return 0.0
+    tip = np.array([fk(counts_to_joints(u, ctx.geometry, ctx.counts_per_unit), ctx.geometry)[0]
+                    for u in ds.arrays["commanded_counts"]])
     speed = np.linalg.norm(np.gradient(tip, t, axis=0), axis=1)
-    best, best_rms = 0.0, np.inf
-    for delay in np.arange(0.0, MAX_DELAY_S + STEP_S / 2, STEP_S):
+    moving = speed > MOVING_MM_S
+    if moving.sum() < MIN_MOVING:
+        return 0.0
+    edges = np.quantile(speed[moving], np.linspace(0.0, 1.0, SPEED_BINS + 1))
+    bins = [moving & (speed >= lo) & (speed <= hi) for lo, hi in zip(edges[:-1], edges[1:])]
+    delays = np.arange(0.0, MAX_DELAY_S + STEP_S / 2, STEP_S)
+    rms = np.full((len(delays), len(bins)), np.inf)
+    for i, delay in enumerate(delays):
         position, _, valid = _at(ds, t + delay)
-        keep = valid & (speed > MOVING_MM_S)
-        if keep.sum() < MIN_MOVING:
-            return 0.0
-        residual = tip[keep] - position[keep]
-        residual -= residual.mean(axis=0)
-        rms = float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))))
-        if rms < best_rms:
-            best, best_rms = float(delay), rms
-    return round(best, 3)
+        for j, in_bin in enumerate(bins):
+            keep = in_bin & valid
+            if keep.sum() >= 3:
+                residual = tip[keep] - position[keep]
+                residual -= residual.mean(axis=0)
+                rms[i, j] = np.sqrt(np.mean(np.sum(residual ** 2, axis=1)))
+    best = delays[np.argmin(rms, axis=0)]
+    inverse_speed = np.array([1.0 / np.median(speed[b]) for b in bins])
+    if np.ptp(inverse_speed) < MIN_INVERSE_SPEED_SPREAD:      # one speed: nothing to separate
+        lag = float(np.mean(best))
+    else:
+        lag = float(np.polyfit(inverse_speed, best, 1)[1])
+    return round(float(np.clip(round(lag / STEP_S) * STEP_S, 0.0, MAX_DELAY_S)), 3)
 
 
 def with_pose_delay(ds: Dataset, delay_s: float) -> Dataset:
