@@ -22,7 +22,7 @@ import numpy as np
 
 from controllers.kinematics import KINEMATIC_AXES
 from controllers.trajectory import peak_speed_factor
-from daemon.client import ApiClient
+from daemon.client import ApiClient, motion_timeout
 from tools.lib.acquisition import context_from_status
 from tools.lib.excitation import Excitation, ExcitationSpace
 
@@ -44,7 +44,7 @@ def run_in(client: ApiClient, motion: ApiClient, seconds: float, seed: int = 0
                           / (RUN_IN_SPACE.speed_fraction * ctx.max_counts_per_s)))
     points, times = np.vstack([points, here]), np.append(times, times[-1] + max(1.0, home_s))
     motion.call("move_counts", {"waypoints": points.round().tolist(), "times": times.tolist()},
-                timeout=float(times[-1]) + 15.0)
+                timeout=motion_timeout(float(times[-1])))
     travel = slider_travel_mm(here, points, ctx.counts_per_unit)
     return {"seconds": round(float(times[-1]), 1), "slider_travel_mm": round(travel, 1)}
 

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from controllers.kinematics import FloatArray, matrix_to_quaternion, quaternion_to_matrix, so3_log
-from daemon.client import ApiClient, ApiError
+from daemon.client import ApiClient, ApiError, motion_timeout
 from tools.lib.evaluation import run_in
 from tools.lib.evaluation.tasks import HOME, Leg, Task
 
@@ -202,14 +202,14 @@ class Runner:
         pose = {"position": p.tolist(), "quaternion": matrix_to_quaternion(R).tolist()}
         try:
             self.motion.call("move_to", {"pose": pose, "duration_s": duration},
-                             timeout=duration + 15.0)
+                             timeout=motion_timeout(duration))
         except ApiError as exc:
             needed = _NEEDS.search(exc.message)
             if exc.code != ERR_LIMIT or needed is None:
                 raise
             duration = float(needed.group(1)) * 1.2
             self.motion.call("move_to", {"pose": pose, "duration_s": duration},
-                             timeout=duration + 15.0)
+                             timeout=motion_timeout(duration))
         self._last_target = (p, R)
 
     def _move_duration(self, p: FloatArray, R: FloatArray) -> float:
@@ -229,7 +229,7 @@ class Runner:
         def move() -> None:
             try:
                 outcome["reply"] = self.motion.call("track", leg.track_params(),
-                                                    timeout=leg.duration_s + 20.0)
+                                                    timeout=motion_timeout(leg.duration_s))
             except Exception as exc:            # handed to the sampling thread below
                 outcome["error"] = exc
 
