@@ -27,7 +27,12 @@ time, so that pose is what was being commanded then). Safety of the loop:
   its velocity limits cannot follow;
 * while the feed-forward reports its last command held at a limit (``saturated``, e.g. a
   learned model scaled back to the bending limit), the offset may shrink but not grow: the
-  error it cannot remove is not wound up, to be unwound slowly once the pose is reachable.
+  error it cannot remove is not wound up, to be unwound slowly once the pose is reachable;
+* ``error="tracking"`` integrates only while the reference is slow (``max_ref_speed_mm_s``,
+  ``max_ref_rate_deg_s`` over the ``REF_RATE_SPAN_S`` before the sample): while it moves
+  fast the tracking error is mostly the loop's lag (tracker, drives, controller period),
+  which changes direction with the motion, and integrating it overshoots (task B's 15°
+  orientation steps: the hybrid was 1.71 mm / 4.78° against the GRU's 1.0 mm / 3.2°).
 """
 
 from __future__ import annotations
@@ -39,7 +44,9 @@ from typing import Any, Callable
 import numpy as np
 
 from controllers.base import ControlContext, Controller, ControlInput, ControllerError, Reference
-from controllers.kinematics import FloatArray, counts_to_joints, fk, pose_error, so3_exp
+from controllers.kinematics import FloatArray, counts_to_joints, fk, pose_error, so3_exp, so3_log
+
+REF_RATE_SPAN_S = 0.1            # the reference's speed is measured over this span
 
 
 @dataclass(frozen=True)
@@ -67,6 +74,7 @@ class TrackerFeedback:
                  max_offset_mm: float = 5.0, max_offset_deg: float = 10.0,
                  max_age_s: float = 0.1, max_rate_mm_s: float = 2.0,
                  max_rate_deg_s: float = 4.0, error: str = "model",
+                 max_ref_speed_mm_s: float = 8.0, max_ref_rate_deg_s: float = 5.0,
                  saturated: Callable[[], bool] | None = None) -> None:
         if not 0.0 < gain < 1.0:
             raise ValueError(f"gain must be in (0, 1), got {gain}")
@@ -79,11 +87,14 @@ class TrackerFeedback:
         self.gain, self.max_age_s = gain, max_age_s
         self.max_offset_mm, self.max_offset_rad = max_offset_mm, math.radians(max_offset_deg)
         self.max_rate_mm_s, self.max_rate_rad_s = max_rate_mm_s, math.radians(max_rate_deg_s)
+        self.max_ref_speed_mm_s = max_ref_speed_mm_s
+        self.max_ref_rate_rad_s = math.radians(max_ref_rate_deg_s)
         self.dp, self.dw = np.zeros(3), np.zeros(3)
         self._last_sample_t: float | None = None
         self.updates = 0
         self.skipped = 0
         self.held_saturated = 0          # updates that would have grown a saturated offset
+        self.held_moving = 0             # samples not integrated: the reference moved fast
 
     def reset(self, inp: ControlInput) -> None:
         """The offset is kept: it is the model's error near the present pose, which a new
@@ -117,6 +128,9 @@ class TrackerFeedback:
             e = pose_error(p_model, R_model, inp.tracker_position, inp.tracker_rotation)
             step_p, step_w = e[:3] - self.dp, e[3:] - self.dw
         else:                                 # it integrates the remaining tracking error
+            if self._reference_fast(inp.reference, sample_t):
+                self.held_moving += 1
+                return
             p_ref, R_ref = inp.reference.pose(sample_t)
             e = pose_error(p_ref, R_ref, inp.tracker_position, inp.tracker_rotation)
             step_p, step_w = e[:3], e[3:]
@@ -135,13 +149,21 @@ class TrackerFeedback:
         self.dp, self.dw = dp, dw
         self.updates += 1
 
+    def _reference_fast(self, reference: Reference, t: float) -> bool:
+        p0, R0 = reference.pose(t - REF_RATE_SPAN_S)
+        p1, R1 = reference.pose(t)
+        speed = float(np.linalg.norm(p1 - p0)) / REF_RATE_SPAN_S
+        rate = float(np.linalg.norm(so3_log(R0.T @ R1))) / REF_RATE_SPAN_S
+        return speed > self.max_ref_speed_mm_s or rate > self.max_ref_rate_rad_s
+
     def describe(self) -> dict[str, Any]:
         return {**self.inner.describe(), "name": self.name, "kind": self.kind,
                 "feedforward": self.inner.name, "gain": self.gain, "error": self.error,
                 "offset_mm": [round(float(v), 4) for v in self.dp],
                 "offset_deg": [round(math.degrees(float(v)), 4) for v in self.dw],
                 "tracker_updates": self.updates, "tracker_skipped": self.skipped,
-                "tracker_held_saturated": self.held_saturated}
+                "tracker_held_saturated": self.held_saturated,
+                "tracker_held_moving": self.held_moving}
 
 
 def _clamp(v: FloatArray, limit: float) -> FloatArray:

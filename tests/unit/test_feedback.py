@@ -7,7 +7,7 @@ import pytest
 
 from controllers.base import ControlContext, ControlInput, HoldReference
 from controllers.feedback import TrackerFeedback
-from controllers.kinematics import ik, joints_to_counts
+from controllers.kinematics import ik, joints_to_counts, so3_exp
 from daemon.config import load_config
 
 CTX = ControlContext.from_config(load_config("config/sim.toml"))
@@ -145,3 +145,43 @@ def test_while_the_feedforward_is_saturated_the_offset_may_shrink_but_not_grow()
     at_limit["now"] = False
     fb.step(_inp(2.1, short))
     assert fb.dp[0] == pytest.approx(0.3, abs=1e-9)           # free again
+
+
+class Turning:
+    """REF's pose turning about Y at ``rate_deg_s`` until ``stop_t``, then held there."""
+
+    end_time = 100.0
+
+    def __init__(self, rate_deg_s: float, stop_t: float) -> None:
+        self.rate, self.stop_t = np.radians(rate_deg_s), stop_t
+
+    def pose(self, t: float):
+        return REF.position, so3_exp([0.0, self.rate * min(t, self.stop_t), 0.0])
+
+
+def test_the_tracking_error_is_not_integrated_while_the_reference_moves_fast() -> None:
+    """Task B's orientation steps: while the reference turns, the tracked tip lags it, and
+    that lag (which turns with the motion) must not be wound into the offset; once the
+    reference is slow again, what is left is integrated."""
+    reference = Turning(20.0, stop_t=2.0)
+    fb = TrackerFeedback(Recording(), CTX, kind="hybrid", name="h", gain=0.5, error="tracking",
+                         max_offset_deg=90.0, **FAST)
+
+    def step(t: float) -> None:                               # the tip stays at the start
+        fb.step(ControlInput(t=t, reference=reference, measured_counts=AT_REF,
+                             history=np.zeros((1, 6)), history_period_s=0.02,
+                             tracker_position=REF.position.copy(), tracker_rotation=np.eye(3),
+                             tracker_age_s=0.01))
+    for k in range(10):
+        step(1.0 + 0.1 * k)                                   # turning at 20°/s
+    assert np.all(fb.dw == 0.0) and fb.held_moving == 10
+    assert fb.describe()["tracker_held_moving"] == 10
+    step(2.3)                                                 # held: the error is integrated
+    assert fb.dw[1] == pytest.approx(0.5 * np.radians(40.0), rel=1e-6)
+    slow = TrackerFeedback(Recording(), CTX, kind="hybrid", name="h", gain=0.5,
+                           error="tracking", **FAST)
+    slow.step(ControlInput(t=1.0, reference=Turning(2.0, stop_t=5.0), measured_counts=AT_REF,
+                           history=np.zeros((1, 6)), history_period_s=0.02,
+                           tracker_position=REF.position.copy(), tracker_rotation=np.eye(3),
+                           tracker_age_s=0.01))
+    assert slow.dw[1] > 0.0 and slow.held_moving == 0         # 2°/s: slow enough to follow
