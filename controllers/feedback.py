@@ -32,7 +32,7 @@ time, so that pose is what was being commanded then). Safety of the loop:
   ``max_ref_rate_deg_s`` over the ``REF_RATE_SPAN_S`` before the sample): while it moves
   fast the tracking error is mostly the loop's lag (tracker, drives, controller period),
   which changes direction with the motion, and integrating it overshoots (task B's 15°
-  orientation steps: the hybrid was 1.71 mm / 4.78° against the GRU's 1.0 mm / 3.2°).
+  orientation steps: the hybrid was 1.68 mm / 4.72° against the GRU's 1.24 mm / 3.93°; 1.20 / 3.48 with the gate).
 """
 
 from __future__ import annotations
