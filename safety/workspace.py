@@ -52,6 +52,13 @@ class Dome:
                 f"φ{2 * self.radius_mm:.0f} × {self.height_mm:.0f} mm")
 
 
+#: A bending this close past the limit is on it: inverse kinematics projects onto the limit
+#: radially, and the counts → joints round trip then reads a third of such poses a few ulps
+#: past it, which the cycle would have counted as a violation (a Jacobian fallback steering
+#: along the limit latched FAULT after 3 cycles on task B). 1e-9 rad = 6e-8°: rounding only.
+ROUNDING_RAD = 1e-9
+
+
 class BendingLimit:
     """|θ| of each segment ≤ max, on motor counts (the map counts → bending is linear)."""
 
@@ -75,13 +82,13 @@ class BendingLimit:
         further: else it could never be moved again."""
         q = self._to_joints @ np.asarray(counts6, dtype=float)
         wanted = (math.hypot(q[0], q[1]), math.hypot(q[2], q[3]))
-        if max(wanted) <= self.max_rad:               # the common case: nothing more to do
+        if max(wanted) <= self.max_rad + ROUNDING_RAD:   # the common case: nothing to do
             return list(counts6), None
         there = self.bends(present) if present is not None else (0.0, 0.0)
         violation = None
         for seg, (i, j) in enumerate(((0, 1), (2, 3)), start=1):
             bend, limit = wanted[seg - 1], max(self.max_rad, there[seg - 1] + 1e-9)
-            if bend > limit:
+            if bend > limit + ROUNDING_RAD:
                 q[i] *= limit / bend
                 q[j] *= limit / bend
                 violation = (f"segment {seg} bending {math.degrees(bend):.1f}° exceeds "

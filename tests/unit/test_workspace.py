@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
-from controllers.kinematics import RobotGeometry, joints_to_counts
+from controllers.kinematics import JointLimits, RobotGeometry, joints_to_counts
 from safety.workspace import BendingLimit, Dome
 
 CPU = [22528.0] * 4 + [125.156, 22528.0]
@@ -59,3 +60,19 @@ def test_a_segment_already_past_the_limit_may_hold_and_come_back_but_not_bend_fu
     assert violation.startswith("segment 1 bending 97.0° exceeds 90°")
     assert math.degrees(limit.bends(out)[0]) == pytest.approx(95.0)
     assert limit.clip(counts(95.0))[1] is not None              # without the present: the limit
+
+
+def test_a_pose_projected_onto_the_limit_is_on_it_not_past_it() -> None:
+    """Inverse kinematics projects a bending past the limit radially onto it; read back from
+    counts, a third of such poses came out a few ulps past, and a Jacobian controller
+    steering along the limit latched FAULT on them. A real excess is still one."""
+    geom, joint_limits = RobotGeometry(), JointLimits()
+    limit = BendingLimit(geom, CPU, max_bend_deg=joint_limits.theta_max_deg)
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        q = 10.0 * rng.normal(size=6)
+        q[4], q[5] = 0.1, 10.0
+        counts = list(joints_to_counts(joint_limits.project(q), geom, CPU))
+        assert limit.clip(counts, [0.0] * 6) == (counts, None)
+    past = [math.radians(90.001), 0.0, 0.0, 0.0, 0.0, 5.0]
+    assert limit.clip(list(joints_to_counts(past, geom, CPU)))[1] is not None
