@@ -167,21 +167,18 @@ def test_the_tracking_error_is_not_integrated_while_the_reference_moves_fast() -
     fb = TrackerFeedback(Recording(), CTX, kind="hybrid", name="h", gain=0.5, error="tracking",
                          max_offset_deg=90.0, **FAST)
 
-    def step(t: float) -> None:                               # the tip stays at the start
-        fb.step(ControlInput(t=t, reference=reference, measured_counts=AT_REF,
-                             history=np.zeros((1, 6)), history_period_s=0.02,
-                             tracker_position=REF.position.copy(), tracker_rotation=np.eye(3),
-                             tracker_age_s=0.01))
+    def at_start(t: float, ref: Turning) -> ControlInput:     # the tip stays at the start
+        return ControlInput(t=t, reference=ref, measured_counts=AT_REF,
+                            history=np.zeros((1, 6)), history_period_s=0.02,
+                            tracker_position=REF.position.copy(), tracker_rotation=np.eye(3),
+                            tracker_age_s=0.01)
     for k in range(10):
-        step(1.0 + 0.1 * k)                                   # turning at 20°/s
+        fb.step(at_start(1.0 + 0.1 * k, reference))           # turning at 20°/s
     assert np.all(fb.dw == 0.0) and fb.held_moving == 10
     assert fb.describe()["tracker_held_moving"] == 10
-    step(2.3)                                                 # held: the error is integrated
+    fb.step(at_start(2.3, reference))                         # held: the error is integrated
     assert fb.dw[1] == pytest.approx(0.5 * np.radians(40.0), rel=1e-6)
     slow = TrackerFeedback(Recording(), CTX, kind="hybrid", name="h", gain=0.5,
                            error="tracking", **FAST)
-    slow.step(ControlInput(t=1.0, reference=Turning(2.0, stop_t=5.0), measured_counts=AT_REF,
-                           history=np.zeros((1, 6)), history_period_s=0.02,
-                           tracker_position=REF.position.copy(), tracker_rotation=np.eye(3),
-                           tracker_age_s=0.01))
+    slow.step(at_start(1.0, Turning(2.0, stop_t=5.0)))
     assert slow.dw[1] > 0.0 and slow.held_moving == 0         # 2°/s: slow enough to follow
