@@ -21,8 +21,9 @@ from daemon.api import default_socket_path
 def motion_timeout(duration_s: float) -> float:
     """How long a client waits for a motion's answer: the daemon checks a task-space path
     sample by sample (controllers/preflight.py) before it starts it, and on a busy 2-core VM
-    that took up to 0.2 s per second of path (an 86 s track answered after 101 s), so the
-    wait grows with the duration instead of a fixed margin."""
+    that took up to 0.2 s per second of path while it ran in a thread (an 86 s track answered
+    after 101 s); in its own process (daemon/path_check.py) about 0.05 s. The wait grows with
+    the duration instead of a fixed margin."""
     return 1.5 * duration_s + 20.0
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from controllers.base import ControlContext, ControllerError
 from controllers.kinematics import (KINEMATIC_AXES, FloatArray, counts_to_joints, fk,
                                     matrix_to_quaternion, quaternion_to_matrix)
-from controllers.preflight import PreflightError, check_reference
+from controllers.preflight import Preflight, PreflightError
 from controllers.trajectory import PoseMove, Waypoints, builtin, peak_speed_factor
 from daemon.api import ApiServer, app_error, invalid_params, require
 from controllers.trajectory import CountsPath
@@ -39,6 +39,7 @@ MAX_DURATION_S = 600.0
 TRACKER_GRACE_S = 0.5      # an outcome waits this long for a valid frame (a dropout, a late one)
 
 Waiter = Callable[[Callable[[], bool], float], Awaitable[bool]]
+PathCheck = Callable[..., Preflight]     # check_reference's signature (daemon.path_check)
 
 
 def _vector(value: Any, n: int, what: str) -> FloatArray:
@@ -82,9 +83,11 @@ def pose_dict(p: FloatArray, R: FloatArray) -> dict[str, list[float]]:
 class MotionApi:
     def __init__(self, robot: Robot, runner: ControllerRunner, ctx: ControlContext, dome: Dome,
                  bending: BendingLimit, wait: Waiter, settle_s: float, feedback_kinds: set[str],
-                 tracker_pose: Callable[[], Any] | None) -> None:
-        """``tracker_pose`` is None without a tracker (then there is nothing to wait for)."""
+                 tracker_pose: Callable[[], Any] | None, check_path: PathCheck) -> None:
+        """``tracker_pose`` is None without a tracker (then there is nothing to wait for);
+        ``check_path`` blocks for the preflight's seconds (it runs in a worker thread)."""
         self.robot, self.runner, self.ctx, self.dome, self.bending = robot, runner, ctx, dome, bending
+        self._check_path = check_path
         self._wait, self.settle_s = wait, settle_s
         self._feedback_kinds = feedback_kinds
         self._tracker_pose = tracker_pose or (lambda: None)
@@ -151,7 +154,7 @@ class MotionApi:
         not begin with the reference already that far ahead of the robot."""
         t0 = time.monotonic() + LEAD_S
         try:
-            pre = await asyncio.to_thread(check_reference, make_reference(t0), t0, start_counts,
+            pre = await asyncio.to_thread(self._check_path, make_reference(t0), t0, start_counts,
                                           self.ctx, self.dome)
         except PreflightError as exc:
             raise app_error(ERR_LIMIT, f"{label} refused: {exc}") from None

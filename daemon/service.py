@@ -36,6 +36,7 @@ from daemon.telemetry_sources import (CycleSources, models_metadata, recording_m
 from daemon.control import ControllerRunner
 from daemon.controllers import FEEDBACK_KINDS, builtin_controllers, load_models_dir
 from daemon.motion_api import ERR_MOTION, MotionApi
+from daemon.path_check import PathChecker
 from daemon.cycle import BusSyncClock, CycleThread
 from daemon.notify import SystemdNotifier
 from daemon.robot import CommandError, Robot, RobotState
@@ -131,6 +132,7 @@ class Daemon:
         self.calibration: Calibration | None = None
         self.recorder: Recorder | None = None
         self.teleop: TeleopApi | None = None
+        self.path_checker = PathChecker()
         self.live: LiveView | None = None
         self._run_dir: tempfile.TemporaryDirectory[str] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -267,6 +269,7 @@ class Daemon:
             await asyncio.to_thread(self.teleop.session.stop, "daemon stopping")
         if self.runner is not None:
             self.runner.stop()
+        await asyncio.to_thread(self.path_checker.close)
         if self.pendant is not None:
             self.pendant.close()
         if self.tracker is not None:
@@ -482,8 +485,11 @@ class Daemon:
             motion = MotionApi(self._robot(), self.runner, ctx, dome,
                                BendingLimit(ctx.geometry, ctx.counts_per_unit, safety.max_bend_deg),
                                self._wait, self.config.controllers.move_settle_s, FEEDBACK_KINDS,
-                               self._tracker_pose if self.tracker is not None else None)
+                               self._tracker_pose if self.tracker is not None else None,
+                               self.path_checker.check)
             motion.register(api)
+            self.path_checker.start()
+            log.info("path_check.started", pid=self.path_checker.pid)
             self.teleop = TeleopApi(self.config, self._robot(), self.runner, dome,
                                     motion.start_pose)
             self.teleop.register(api)
