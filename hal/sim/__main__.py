@@ -53,8 +53,12 @@ class SimService:
         self.args = args
         self.config = load_config(args.config)
         self.hub = CanHub(port=args.port, bitrate=self.config.bus.bitrate)
-        self.control_path = args.control_socket or os.path.join(
-            tempfile.mkdtemp(prefix="desect-sim-"), "control.sock")
+        # without a given socket: a folder of this run only, removed on stop (with the
+        # Aurora's pty link), so runs do not pile up folders in /tmp
+        self._run_dir = None if args.control_socket else tempfile.TemporaryDirectory(
+            prefix="desect-sim-")
+        self.control_path = args.control_socket or os.path.join(self._run_dir.name,
+                                                                "control.sock")
         self.api = ApiServer(self.control_path)
         self.sim: Simulator | None = None
         self.aurora: AuroraSim | None = None
@@ -99,6 +103,8 @@ class SimService:
         if self.sim is not None:
             await asyncio.to_thread(self.sim.stop)
         await self.hub.stop()
+        if self._run_dir is not None:
+            self._run_dir.cleanup()
 
     async def _fault(self, params: Any) -> dict[str, Any]:
         assert self.sim is not None

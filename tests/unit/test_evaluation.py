@@ -270,22 +270,32 @@ def _doc(entries: list, commit: str, **protocol) -> dict:
 
 
 def test_merge_carries_only_the_missing_pairs_marked_and_refuses_another_protocol(tmp_path) -> None:
-    from tools.lib.evaluation import merging
+    from tools.lib.evaluation import merging, tables
     task = tasks.build("rectangle", SPEED, quick=True)
     runs = {name: RunRecord(name, task, 0, [_record(task.legs[0], [off, 0, 0], [0, 0, 0],
                                                     controller=name)])
             for name, off in (("jacobian", 0.5), ("gru", 0.2))}
     old_gru = dict(result_entry("gru", "gru", [runs["jacobian"]]))       # superseded below
-    earlier = _doc([result_entry("jacobian", "jacobian", [runs["jacobian"]]), old_gru], "old")
+    earlier = _doc([result_entry("jacobian", "jacobian", [runs["jacobian"]]), old_gru], "old",
+                   tables={"ablation": {"path": "a.json", "settings": {"epochs": 8},
+                                        "configs": []}})
     path = tmp_path / "earlier.json"
     path.write_text(__import__("json").dumps(earlier))
     now = _doc([result_entry("gru", "gru", [runs["gru"]])], "new")
     merged = merging.merge(now, merging.load(path), path)
     assert [(e["controller"], e.get("carried_from", {}).get("commit")) for e in merged["results"]] \
         == [("jacobian", "old"), ("gru", None)]
+    assert merged["tables"]["ablation"]["carried_from"]["commit"] == "old"
+    mine = {"path": "b.json", "settings": {}, "configs": []}             # made now: not carried
+    assert merging.merge(_doc([], "x", tables={"ablation": mine}), earlier, path)["tables"] \
+        == {"ablation": mine}
     assert merged["results"][1]["rmse_pos_mm"] == pytest.approx(0.2)     # this run's gru
     again = merging.merge(_doc([], "newer"), merged, "merged.json")      # provenance kept
     assert again["results"][0]["carried_from"]["commit"] == "old"
+    assert again["tables"]["ablation"]["carried_from"]["commit"] == "old"
+    ablation = "\n".join(tables.report_lines({"ablation": merged["tables"]["ablation"]}))
+    assert ablation.startswith("## Table III") and \
+        "† carried (`--merge`) from `tools/evaluate (old)` on at old, commit `old`." in ablation
     text = report.render(merged, [task], {}, Path("."))
     assert "| 1/1 † |" in text and "† jacobian: carried (`--merge`) from `tools/evaluate (old)`" in text
     with pytest.raises(merging.MergeError, match="speed_mm_s"):

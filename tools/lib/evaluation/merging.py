@@ -5,7 +5,8 @@ run on the 2-core VM, so re-running every controller after retraining one model 
 Only the results of controller-task pairs this run did not measure are carried, each marked
 with the command, commit and time that measured it, and only from a run made with the same
 protocol (source, task speed, quick, sample rate): numbers from another protocol would not
-compare.
+compare. The other tables (``--tables``) this run did not make are carried the same way, so
+re-running two controllers does not drop Table I and III from the report.
 """
 
 from __future__ import annotations
@@ -44,12 +45,17 @@ def check_protocol(earlier: dict[str, Any], now: dict[str, Any], path: str | Pat
 
 
 def merge(doc: dict[str, Any], earlier: dict[str, Any], path: str | Path) -> dict[str, Any]:
-    """``doc`` with the earlier results of the controller-task pairs it lacks put first, each
-    with ``carried_from`` (an entry carried before keeps its original provenance)."""
+    """``doc`` with the earlier results of the controller-task pairs it lacks put first, and
+    the earlier tables it lacks, each with ``carried_from`` (an entry carried before keeps its
+    original provenance)."""
     check_protocol(earlier, doc, path)
     have = {(e["controller"], e["task"]) for e in doc["results"]}
     origin = {"file": str(path), "command": earlier["command"], "commit": earlier["commit"],
               "created": earlier["created"]}
     carried = [dict(e, carried_from=e.get("carried_from") or origin)
                for e in earlier["results"] if (e["controller"], e["task"]) not in have]
-    return dict(doc, results=carried + doc["results"])
+    tables = dict(doc.get("tables") or {})
+    for name, table in (earlier.get("tables") or {}).items():
+        if name not in tables:
+            tables[name] = dict(table, carried_from=table.get("carried_from") or origin)
+    return dict(doc, results=carried + doc["results"], tables=tables)

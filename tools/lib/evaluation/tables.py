@@ -70,5 +70,15 @@ def report_lines(tables: dict[str, Any]) -> list[str]:
     out: list[str] = []
     for name in TABLES:
         if name in tables:
-            out += LINES[name](tables[name])
+            lines = LINES[name](tables[name])
+            out += lines[:2] + _carried_note(tables[name]) + lines[2:]
     return out
+
+
+def _carried_note(table: dict[str, Any]) -> list[str]:
+    """Under the heading: where a table carried by ``--merge`` was made."""
+    origin = table.get("carried_from")
+    if not origin:
+        return []
+    return [f"† carried (`--merge`) from `{origin['command']}` on {origin['created']}, "
+            f"commit `{origin['commit']}`.", ""]
