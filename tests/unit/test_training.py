@@ -42,9 +42,11 @@ from tools.lib.training import ablation, cli
 from tools.lib.training.data import SPLITS, Split, dataset_windows, split_blocks, truncate
 from tools.lib.training.export import build_metadata, export_onnx, probe_batch, verify
 from tools.lib.training.loop import (JITTER_FRACTION, TrainConfig, fit, history_sigma,
+                                     train_ensemble,
                                      perturb_history, train_model)
 from tools.lib.training.metrics import count_mae, hold_previous_mae, nominal_mae
-from tools.lib.training.models import Controller, Normalisation
+from tools.lib.training.card import model_card
+from tools.lib.training.models import Controller, Ensemble, Normalisation
 
 RATE_HZ = 5.0
 SAMPLES = 1500                      # 300 s: ~1000 training windows, enough not to overfit
@@ -223,7 +225,7 @@ def test_onnx_round_trip(kind: str, ds: Dataset, dataset_path: Path, split: Spli
     cfg = TrainConfig(epochs=2)
     model, result = train_model(kind, hidden=16, layers=2, split=split, cfg=cfg,
                                 counts_per_unit=CPU, progress=False)
-    meta = build_metadata(model, ds, dataset_path, split, cfg, result, CTX.geometry.to_dict(),
+    meta = build_metadata(model, ds, dataset_path, split, cfg, [result], CTX.geometry.to_dict(),
                           {"seconds": 0.07, "estimated": True})
     path = tmp_path / f"{kind}.onnx"
     export_onnx(model, path, meta, probe_batch(split))
@@ -254,6 +256,34 @@ def test_onnx_round_trip(kind: str, ds: Dataset, dataset_path: Path, split: Spli
         verify(path, model, probe_batch(split))
 
 
+def test_an_ensemble_is_the_mean_of_its_seeded_members_in_torch_and_in_onnx(
+        ds: Dataset, dataset_path: Path, split: Split, tmp_path: Path) -> None:
+    cfg = TrainConfig(epochs=2, seed=3)
+    ensemble, results = train_ensemble("gru", **TINY, split=split, cfg=cfg, members=2,
+                                       counts_per_unit=CPU, progress=False)
+    alone = [train_model("gru", **TINY, split=split, cfg=TrainConfig(epochs=2, seed=seed),
+                         counts_per_unit=CPU, progress=False)[0] for seed in (3, 4)]
+    X = torch.as_tensor(split.val.X[:32], dtype=torch.float32)
+    with torch.no_grad():
+        want = (alone[0](X) + alone[1](X)) / 2
+        torch.testing.assert_close(ensemble(X), want)
+        assert not torch.allclose(alone[0](X), alone[1](X))     # the seeds did differ
+    meta = build_metadata(ensemble, ds, dataset_path, split, cfg, results,
+                          CTX.geometry.to_dict(), {"seconds": 0.0, "estimated": False})
+    path = tmp_path / "ens.onnx"
+    export_onnx(ensemble, path, meta, probe_batch(split))      # verified against torch inside
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    got = session.run([OUTPUT_NAME], {INPUT_NAME: X.numpy()})[0]
+    np.testing.assert_allclose(got, want.numpy(), rtol=1e-5, atol=1e-3 * float(
+        ensemble.norm.delta_std.min()))
+    v = meta["validation"]
+    assert [m["seed"] for m in v["members"]] == [3, 4] and meta["training"]["members"] == 2
+    card = model_card(meta, "ens.onnx", str(dataset_path), "tools/train ...")
+    assert "mean output of 2 such networks" in card and "member seed 4: ran 2 epochs" in card
+    with pytest.raises(ValueError, match="one kind and size"):
+        Ensemble([alone[0], Controller("lstm", **TINY, norm=alone[0].norm)])
+
+
 def test_cli_end_to_end(dataset_path: Path, tmp_path: Path,
                         capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "models"
@@ -269,6 +299,17 @@ def test_cli_end_to_end(dataset_path: Path, tmp_path: Path,
     assert "ms later, the tracked pose's lag behind the commands (estimated from the data" in card
     assert (out / "tiny-loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "tiny.onnx" in capsys.readouterr().out
+
+
+def test_cli_ensemble_writes_one_model_of_its_members(dataset_path: Path, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "models"
+    assert cli.main(["--data", str(dataset_path), "--kind", "gru", "--out", str(out),
+                     "--hidden", "16", "--layers", "1", "--epochs", "2", "--name", "pair",
+                     "--ensemble", "2", "--seed", "5", "--no-progress"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["pair-loss.png", "pair.md", "pair.onnx"]
+    assert "member seed 6: ran 2 epochs" in (out / "pair.md").read_text()
+    assert capsys.readouterr().out.count("2 epochs (best") == 2
 
 
 def test_cli_ablation_writes_json_and_table(dataset_path: Path, tmp_path: Path) -> None:

@@ -48,7 +48,9 @@ def model_card(meta: dict[str, Any], onnx_name: str, dataset_path: str,
         "",
         "## Architecture",
         "",
-        f"- {KIND_NAMES[meta['kind']]}, {meta['layers']} layers x {meta['hidden']} hidden",
+        f"- {KIND_NAMES[meta['kind']]}, {meta['layers']} layers x {meta['hidden']} hidden"
+        + (f"; an ensemble: the mean output of {len(v['members'])} such networks trained "
+           "alike, seeds below" if "members" in v else ""),
         f"- input `{meta['input_name']}` (batch, {meta['history']}, "
         f"{len(meta['input_features'])}) float32, raw units; output `{meta['output_name']}` "
         f"(batch, {len(meta['output_features'])}) float32 counts",
@@ -65,10 +67,7 @@ def model_card(meta: dict[str, Any], onnx_name: str, dataset_path: str,
         f"command-history perturbation x{t.get('history_noise', 0):g} (docs/controllers.md), "
         f"torch threads {t['threads']}",
         f"- loss: {t['loss']}; early stopping: {t['early_stopping']}, patience {t['patience']}",
-        f"- ran {v['epochs']} epochs, best (restored) epoch {v['best_epoch']}, "
-        f"{v['seconds_per_epoch']:.3f} s/epoch",
-        f"- validation loss {v['val_loss']:.5f}, validation MAE {v['val_mae_normalised']:.5f} "
-        "(normalised delta)",
+        *_run_lines(v, t),
         "",
         "## Metrics",
         "",
@@ -86,6 +85,17 @@ def model_card(meta: dict[str, Any], onnx_name: str, dataset_path: str,
 def write_model_card(path: str | Path, meta: dict[str, Any], onnx_name: str,
                      dataset_path: str, command_line: str) -> None:
     Path(path).write_text(model_card(meta, onnx_name, dataset_path, command_line))
+
+
+def _run_lines(v: dict[str, Any], t: dict[str, Any]) -> list[str]:
+    """How training went: the one run, or each member's (seed ...)."""
+    def run(r: dict[str, Any]) -> str:
+        return (f"ran {r['epochs']} epochs, best (restored) epoch {r['best_epoch']}, "
+                f"{r['seconds_per_epoch']:.3f} s/epoch; validation loss {r['val_loss']:.5f}, "
+                f"validation MAE {r['val_mae_normalised']:.5f} (normalised delta)")
+    if "members" not in v:
+        return [f"- {run(v)}"]
+    return [f"- member seed {r['seed']}: {run(r)}" for r in v["members"]]
 
 
 def _pose_delay_line(delay: dict[str, Any] | None) -> str:

@@ -22,7 +22,8 @@ from tools.lib.training.card import write_model_card
 from tools.lib.training.data import Split, dataset_windows, split_blocks, truncate
 from tools.lib.training.export import build_metadata, export_onnx, probe_batch
 from tools.lib.training.latency import MAX_DELAY_S, estimate_pose_delay, with_pose_delay
-from tools.lib.training.loop import TrainConfig, train_model
+from tools.lib.training.loop import TrainConfig, member_seeds, train_ensemble, train_model
+from tools.lib.training.models import Controller, Ensemble
 from tools.lib.training.plotting import loss_curve
 from tools.lib.toolenv import ROOT
 
@@ -95,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weight-decay", type=_float_at_least(0.0, strict=False), default=1e-5,
                    help="Adam L2 penalty")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ensemble", type=_positive_int, default=1, metavar="N",
+                   help="train N models with seeds --seed, --seed + 1, ... and export their "
+                        "mean as one model (default 1: a single model; docs/controllers.md)")
     p.add_argument("--threads", type=_positive_int, default=DEFAULT_THREADS,
                    help=f"torch CPU threads (default {DEFAULT_THREADS}; see below)")
     p.add_argument("--max-samples", type=_positive_int,
@@ -157,20 +161,32 @@ def _stem(args: argparse.Namespace, kind: str) -> str:
 
 def _train_one(args: argparse.Namespace, kind: str, ds: Dataset, split: Split,
                cfg: TrainConfig, out: Path, command: str, ctx: ControlContext) -> None:
-    model, result = train_model(kind, args.hidden, args.layers, split, cfg,
-                                np.asarray(ds.meta["counts_per_unit"]),
-                                progress=not args.no_progress)
-    meta = build_metadata(model, ds, args.data, split, cfg, result, ctx.geometry.to_dict(),
+    counts_per_unit = np.asarray(ds.meta["counts_per_unit"])
+    model: Controller | Ensemble
+    if args.ensemble == 1:
+        model, result = train_model(kind, args.hidden, args.layers, split, cfg,
+                                    counts_per_unit, progress=not args.no_progress)
+        results = [result]
+    else:
+        model, results = train_ensemble(kind, args.hidden, args.layers, split, cfg,
+                                        args.ensemble, counts_per_unit,
+                                        progress=not args.no_progress)
+    meta = build_metadata(model, ds, args.data, split, cfg, results, ctx.geometry.to_dict(),
                           args.pose_delay)
     stem = _stem(args, kind)
     onnx_path = out / f"{stem}.onnx"
     export_onnx(model, onnx_path, meta, probe_batch(split))
     write_model_card(out / f"{stem}.md", meta, onnx_path.name, args.data, command)
-    loss_curve(out / f"{stem}-loss.png", result,
-               f"{stem} ({kind.upper()} {args.layers}x{args.hidden}, {result.epochs} epochs)")
+    size = f"{kind.upper()} {args.layers}x{args.hidden}"
+    if len(results) > 1:
+        size = f"mean of {len(results)} {size}"
+    loss_curve(out / f"{stem}-loss.png", results,
+               f"{stem} ({size}, {sum(r.epochs for r in results)} epochs)",
+               member_seeds(cfg, len(results)))
     v = meta["validation"]
-    print(f"{onnx_path}: {result.epochs} epochs (best {result.best_epoch}), "
-          f"{result.seconds_per_epoch:.3f} s/epoch, MAE val {v['val_mae_counts_mean']:.1f} / "
+    runs = ", ".join(f"{r.epochs} epochs (best {r.best_epoch}) at {r.seconds_per_epoch:.3f} "
+                     "s/epoch" for r in results)
+    print(f"{onnx_path}: {runs}, MAE val {v['val_mae_counts_mean']:.1f} / "
           f"test {v['test_mae_counts_mean']:.1f} counts (hold-previous val "
           f"{v['val_hold_mae_counts_mean']:.1f})")
 

@@ -37,9 +37,9 @@ from controllers.learned_io import (
 )
 from daemon.version import code_version
 from tools.lib.training.data import AXIS_UNITS, Split
-from tools.lib.training.loop import TrainConfig, TrainResult
+from tools.lib.training.loop import TrainConfig, TrainResult, member_seeds
 from tools.lib.training.metrics import as_tensor, count_mae, hold_previous_mae, predict
-from tools.lib.training.models import Controller
+from tools.lib.training.models import Controller, Ensemble
 
 OPSET = 18
 PROBE_WINDOWS = 64
@@ -47,9 +47,10 @@ RTOL = 1e-6             # float32 rounding of u_{k-1} + delta (counts reach ~7e5
 ATOL_STEPS = 1e-3       # plus 0.1 % of a typical step (delta_std) per axis
 
 
-def validation_summary(model: Controller, split: Split, counts_per_unit: list[float],
-                       result: TrainResult) -> dict[str, Any]:
-    """metadata["validation"]: errors per axis in counts and in mm / deg, and the run."""
+def validation_summary(model: Controller | Ensemble, split: Split, counts_per_unit: list[float],
+                       results: list[TrainResult], seeds: list[int]) -> dict[str, Any]:
+    """metadata["validation"]: errors per axis in counts and in mm / deg, and the run (of an
+    ensemble: its members' runs, under ``members``)."""
     scale = np.abs(np.asarray(counts_per_unit, dtype=float))
     out: dict[str, Any] = {}
     for name in ("val", "test"):
@@ -62,17 +63,24 @@ def validation_summary(model: Controller, split: Split, counts_per_unit: list[fl
         out[f"{name}_hold_mae_counts"] = hold.tolist()
         out[f"{name}_hold_mae_counts_mean"] = float(hold.mean())
         out[f"{name}_samples"] = len(w)
-    out.update(train_samples=len(split.train), val_loss=result.best_val_loss,
-               val_mae_normalised=result.best_val_mae, epochs=result.epochs,
-               best_epoch=result.best_epoch, seconds_per_epoch=result.seconds_per_epoch)
+    runs = [{"seed": seed, "val_loss": r.best_val_loss, "val_mae_normalised": r.best_val_mae,
+             "epochs": r.epochs, "best_epoch": r.best_epoch,
+             "seconds_per_epoch": r.seconds_per_epoch} for seed, r in zip(seeds, results)]
+    out["train_samples"] = len(split.train)
+    if len(runs) == 1:
+        out.update({k: v for k, v in runs[0].items() if k != "seed"})
+    else:
+        out["members"] = runs
     return out
 
 
-def build_metadata(model: Controller, ds: Dataset, dataset_path: str | Path, split: Split,
-                   cfg: TrainConfig, result: TrainResult, geometry: dict[str, float],
-                   pose_delay: dict[str, Any]) -> dict[str, Any]:
+def build_metadata(model: Controller | Ensemble, ds: Dataset, dataset_path: str | Path,
+                   split: Split, cfg: TrainConfig, results: list[TrainResult],
+                   geometry: dict[str, float], pose_delay: dict[str, Any]) -> dict[str, Any]:
     """Everything learned_io requires plus what the model card and a later audit need;
-    ``pose_delay`` = {"seconds", "estimated"} (:mod:`tools.lib.training.latency`)."""
+    ``results`` one per member (seeds from ``cfg.seed`` up); ``pose_delay`` = {"seconds",
+    "estimated"} (:mod:`tools.lib.training.latency`)."""
+    seeds = member_seeds(cfg, len(results))
     counts_per_unit = [float(c) for c in ds.meta["counts_per_unit"]]
     meta = {
         "format_version": FORMAT_VERSION, "kind": model.kind,
@@ -88,11 +96,11 @@ def build_metadata(model: Controller, ds: Dataset, dataset_path: str | Path, spl
         "code_version": code_version(), "hidden": model.hidden, "layers": model.layers,
         "training": {"epochs_max": cfg.epochs, "patience": cfg.patience, "batch": cfg.batch,
                      "lr": cfg.lr, "weight_decay": cfg.weight_decay, "seed": cfg.seed,
-                     "history_noise": cfg.history_noise,
+                     "history_noise": cfg.history_noise, "members": len(results),
                      "optimizer": "Adam", "loss": "MSE of normalised delta",
                      "early_stopping": "validation MAE of normalised delta",
                      "threads": torch.get_num_threads()},
-        "validation": validation_summary(model, split, counts_per_unit, result),
+        "validation": validation_summary(model, split, counts_per_unit, results, seeds),
         "trained_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "torch_version": torch.__version__,
     }
@@ -105,7 +113,7 @@ def probe_batch(split: Split) -> np.ndarray:
     return X[np.arange(max(4, min(PROBE_WINDOWS, len(X)))) % len(X)].astype(np.float32)
 
 
-def export_onnx(model: Controller, path: str | Path, meta: dict[str, Any],
+def export_onnx(model: Controller | Ensemble, path: str | Path, meta: dict[str, Any],
                 probe: np.ndarray) -> None:
     """Write ``path`` (single file, dynamic batch, metadata) and verify it; RuntimeError if
     onnxruntime disagrees with the eager module."""
@@ -123,7 +131,7 @@ def export_onnx(model: Controller, path: str | Path, meta: dict[str, Any],
         tmp.unlink(missing_ok=True)
 
 
-def _to_onnx(model: Controller, example: torch.Tensor) -> onnx.ModelProto:
+def _to_onnx(model: Controller | Ensemble, example: torch.Tensor) -> onnx.ModelProto:
     """The exporter's graph, its progress chatter and deprecation warnings kept off the
     console (they are about torch internals, not about this model)."""
     log = logging.getLogger("torch.onnx")
@@ -141,7 +149,7 @@ def _to_onnx(model: Controller, example: torch.Tensor) -> onnx.ModelProto:
     return program.model_proto
 
 
-def verify(path: str | Path, model: Controller, probe: np.ndarray) -> None:
+def verify(path: str | Path, model: Controller | Ensemble, probe: np.ndarray) -> None:
     """onnxruntime == eager on the probe batch and on its first window alone (batch 1), and
     the stored metadata passes check_metadata."""
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])

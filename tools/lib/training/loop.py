@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -18,7 +18,7 @@ from tqdm import tqdm
 from tools.lib.training.data import Split, Windows
 from tools.lib.training.metrics import as_tensor, normalised_errors
 from controllers.learned_io import COUNT_FEATURES, PREVIOUS
-from tools.lib.training.models import Controller, Normalisation
+from tools.lib.training.models import Controller, Ensemble, Normalisation
 
 
 #: History perturbation per axis, in axis units (mm, mm, mm, mm, deg, mm): see TrainConfig.
@@ -94,6 +94,21 @@ def train_model(kind: str, hidden: int, layers: int, split: Split, cfg: TrainCon
     val = perturb_history(split.val, sigma, np.random.default_rng(cfg.seed + 1))
     return model, fit(model, split.train, val, cfg, progress, desc=f"{kind} {layers}x{hidden}",
                       sigma=sigma)
+
+
+def train_ensemble(kind: str, hidden: int, layers: int, split: Split, cfg: TrainConfig,
+                   members: int, counts_per_unit: np.ndarray | None = None,
+                   progress: bool = True) -> tuple[Ensemble, list[TrainResult]]:
+    """``members`` controllers trained as :func:`train_model` with seeds ``cfg.seed``,
+    ``cfg.seed + 1``, ...; each stops early on its own."""
+    trained = [train_model(kind, hidden, layers, split, replace(cfg, seed=seed),
+                           counts_per_unit, progress)
+               for seed in member_seeds(cfg, members)]
+    return Ensemble([m for m, _ in trained]), [r for _, r in trained]
+
+
+def member_seeds(cfg: TrainConfig, members: int) -> list[int]:
+    return [cfg.seed + i for i in range(members)]
 
 
 def history_sigma(cfg: TrainConfig, counts_per_unit: np.ndarray | None) -> np.ndarray:

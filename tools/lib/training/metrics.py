@@ -21,7 +21,7 @@ def as_tensor(a: np.ndarray) -> torch.Tensor:
 
 
 @torch.no_grad()
-def predict(model: Controller, X: torch.Tensor) -> torch.Tensor:
+def predict(model: torch.nn.Module, X: torch.Tensor) -> torch.Tensor:
     """Raw counts for every window, in eval mode and in batches."""
     model.eval()
     return torch.cat([model(X[i:i + EVAL_BATCH]) for i in range(0, len(X), EVAL_BATCH)])
@@ -36,7 +36,7 @@ def normalised_errors(model: Controller, X: torch.Tensor, D: torch.Tensor) -> tu
     return float(err.square().mean()), float(err.abs().mean())
 
 
-def count_mae(model: Controller, w: Windows) -> np.ndarray:
+def count_mae(model: torch.nn.Module, w: Windows) -> np.ndarray:
     """Per-axis mean absolute error in counts."""
     out = predict(model, as_tensor(w.X)).double().numpy()
     return np.abs(out - w.Y).mean(0)

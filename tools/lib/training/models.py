@@ -125,3 +125,28 @@ class Controller(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return (nominal_of_target(x) + self.normalised_delta(x) * self.delta_std
                 + self.delta_mean)
+
+
+class Ensemble(nn.Module):
+    """The mean of controllers of one kind and size trained alike but for the seed.
+
+    Why: trainings that differ only in their seed land ~0.1-0.2 mm apart in closed loop on the
+    same task (docs/controllers.md), each wrong in its own way; their mean cancels part of
+    that. The exported graph holds every member (each with its own normalisation, fitted on
+    its own perturbed training split), so the runner sees one model of the usual interface;
+    inference costs a member's time per member.
+    """
+
+    def __init__(self, members: list[Controller]) -> None:
+        super().__init__()
+        if len(members) < 2 or len({(m.kind, m.hidden, m.layers) for m in members}) != 1:
+            raise ValueError("an ensemble needs two or more members of one kind and size")
+        self.members = nn.ModuleList(members)
+        first = members[0]
+        # the first member's constants stand for the ensemble where one set is needed (the
+        # export's tolerance, the metadata's record); the graph uses each member's own
+        self.kind, self.hidden, self.layers, self.norm = first.kind, first.hidden, first.layers, \
+            first.norm
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.stack([m(x) for m in self.members]).mean(0)
