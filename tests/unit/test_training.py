@@ -310,6 +310,10 @@ def test_cli_ensemble_writes_one_model_of_its_members(dataset_path: Path, tmp_pa
     assert sorted(p.name for p in out.iterdir()) == ["pair-loss.png", "pair.md", "pair.onnx"]
     assert "member seed 6: ran 2 epochs" in (out / "pair.md").read_text()
     assert capsys.readouterr().out.count("2 epochs (best") == 2
+    assert cli.main(["--data", str(dataset_path), "--ablation", "--ensemble", "2",
+                     "--out", str(tmp_path / "abl")]) == 2
+    assert "--ensemble does not apply to --ablation" in capsys.readouterr().err
+    assert not (tmp_path / "abl").exists()
 
 
 def test_cli_ablation_writes_json_and_table(dataset_path: Path, tmp_path: Path) -> None:

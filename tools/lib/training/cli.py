@@ -122,6 +122,8 @@ def _fail(message: str) -> int:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
+    if args.ablation and args.ensemble > 1:
+        return _fail("--ensemble does not apply to --ablation (its rows are single models)")
     try:
         ds = truncate(load(args.data), args.max_samples)
         ctx = ControlContext.from_config(load_config(args.config))
