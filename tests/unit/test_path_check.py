@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import os
+import select
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,22 +33,26 @@ def checker() -> Iterator[PathChecker]:
     c.close()
 
 
-def _running(pid: int) -> bool:
-    """Alive and not a zombie (an orphan's zombie may wait for a reaper that never comes)."""
+def _exit_event(pid: int) -> int | None:
+    """A pidfd that turns readable when ``pid`` ends, also for a process that is not our child
+    (a zombie counts as ended); None when it is gone already."""
     try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except FileNotFoundError:
-        return False
-    return state != "Z"
+        return os.pidfd_open(pid)
+    except ProcessLookupError:
+        return None
+
+
+def _ended(event: int | None, timeout_s: float) -> bool:
+    return event is None or bool(select.select([event], [], [], timeout_s)[0])
 
 
 def _gone_within(pid: int, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while _running(pid):
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
+    event = _exit_event(pid)
+    try:
+        return _ended(event, timeout_s)
+    finally:
+        if event is not None:
+            os.close(event)
 
 
 def test_the_check_runs_in_another_process_and_answers_as_in_process(checker) -> None:
@@ -94,8 +97,12 @@ def test_the_checker_ends_when_its_daemon_is_killed() -> None:
     try:
         assert owner.stdout is not None
         child = int(owner.stdout.readline())
-        assert _running(child)
+        event = _exit_event(child)             # opened while the owner still holds the child
+        assert event is not None and not _ended(event, 0.0)
     finally:
         owner.kill()
         owner.wait()
-    assert _gone_within(child, 20.0), "the path checker outlived its daemon"
+    try:
+        assert _ended(event, 20.0), "the path checker outlived its daemon"
+    finally:
+        os.close(event)
