@@ -66,7 +66,8 @@ class PathChecker:
     def _ensure_running(self) -> Connection:
         if self._closed:
             raise PathCheckUnavailable("the daemon is stopping")
-        if self._conn is not None and self._process is not None and self._process.is_alive():
+        if self._process is not None and self._process.is_alive():
+            assert self._conn is not None           # set together with the process
             return self._conn
         self._discard()
         ctx = multiprocessing.get_context("spawn")

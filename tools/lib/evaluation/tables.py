@@ -71,7 +71,7 @@ def report_lines(tables: dict[str, Any]) -> list[str]:
     for name in TABLES:
         if name in tables:
             lines = LINES[name](tables[name])
-            out += lines[:2] + _carried_note(tables[name]) + lines[2:]
+            out += lines[:2] + _carried_note(tables[name]) + lines[2:]   # heading, blank
     return out
 
 

@@ -67,7 +67,7 @@ def model_card(meta: dict[str, Any], onnx_name: str, dataset_path: str,
         f"command-history perturbation x{t.get('history_noise', 0):g} (docs/controllers.md), "
         f"torch threads {t['threads']}",
         f"- loss: {t['loss']}; early stopping: {t['early_stopping']}, patience {t['patience']}",
-        *_run_lines(v, t),
+        *_run_lines(v),
         "",
         "## Metrics",
         "",
@@ -87,7 +87,7 @@ def write_model_card(path: str | Path, meta: dict[str, Any], onnx_name: str,
     Path(path).write_text(model_card(meta, onnx_name, dataset_path, command_line))
 
 
-def _run_lines(v: dict[str, Any], t: dict[str, Any]) -> list[str]:
+def _run_lines(v: dict[str, Any]) -> list[str]:
     """How training went: the one run, or each member's (seed ...)."""
     def run(r: dict[str, Any]) -> str:
         return (f"ran {r['epochs']} epochs, best (restored) epoch {r['best_epoch']}, "

@@ -22,8 +22,7 @@ from tools.lib.training.card import write_model_card
 from tools.lib.training.data import Split, dataset_windows, split_blocks, truncate
 from tools.lib.training.export import build_metadata, export_onnx, probe_batch
 from tools.lib.training.latency import MAX_DELAY_S, estimate_pose_delay, with_pose_delay
-from tools.lib.training.loop import TrainConfig, member_seeds, train_ensemble, train_model
-from tools.lib.training.models import Controller, Ensemble
+from tools.lib.training.loop import TrainConfig, member_seeds, train_ensemble
 from tools.lib.training.plotting import loss_curve
 from tools.lib.toolenv import ROOT
 
@@ -163,16 +162,9 @@ def _stem(args: argparse.Namespace, kind: str) -> str:
 
 def _train_one(args: argparse.Namespace, kind: str, ds: Dataset, split: Split,
                cfg: TrainConfig, out: Path, command: str, ctx: ControlContext) -> None:
-    counts_per_unit = np.asarray(ds.meta["counts_per_unit"])
-    model: Controller | Ensemble
-    if args.ensemble == 1:
-        model, result = train_model(kind, args.hidden, args.layers, split, cfg,
-                                    counts_per_unit, progress=not args.no_progress)
-        results = [result]
-    else:
-        model, results = train_ensemble(kind, args.hidden, args.layers, split, cfg,
-                                        args.ensemble, counts_per_unit,
-                                        progress=not args.no_progress)
+    model, results = train_ensemble(kind, args.hidden, args.layers, split, cfg, args.ensemble,
+                                    np.asarray(ds.meta["counts_per_unit"]),
+                                    progress=not args.no_progress)
     meta = build_metadata(model, ds, args.data, split, cfg, results, ctx.geometry.to_dict(),
                           args.pose_delay)
     stem = _stem(args, kind)

@@ -98,13 +98,14 @@ def train_model(kind: str, hidden: int, layers: int, split: Split, cfg: TrainCon
 
 def train_ensemble(kind: str, hidden: int, layers: int, split: Split, cfg: TrainConfig,
                    members: int, counts_per_unit: np.ndarray | None = None,
-                   progress: bool = True) -> tuple[Ensemble, list[TrainResult]]:
+                   progress: bool = True) -> tuple[Controller | Ensemble, list[TrainResult]]:
     """``members`` controllers trained as :func:`train_model` with seeds ``cfg.seed``,
-    ``cfg.seed + 1``, ...; each stops early on its own."""
+    ``cfg.seed + 1``, ...; each stops early on its own. One member is returned as it is."""
     trained = [train_model(kind, hidden, layers, split, replace(cfg, seed=seed),
                            counts_per_unit, progress)
                for seed in member_seeds(cfg, members)]
-    return Ensemble([m for m, _ in trained]), [r for _, r in trained]
+    models, results = [m for m, _ in trained], [r for _, r in trained]
+    return (models[0] if members == 1 else Ensemble(models)), results
 
 
 def member_seeds(cfg: TrainConfig, members: int) -> list[int]:

@@ -145,8 +145,8 @@ class Ensemble(nn.Module):
         first = members[0]
         # the first member's constants stand for the ensemble where one set is needed (the
         # export's tolerance, the metadata's record); the graph uses each member's own
-        self.kind, self.hidden, self.layers, self.norm = first.kind, first.hidden, first.layers, \
-            first.norm
+        self.kind, self.hidden, self.layers = first.kind, first.hidden, first.layers
+        self.norm = first.norm
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.stack([m(x) for m in self.members]).mean(0)
