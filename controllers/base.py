@@ -114,7 +114,8 @@ class ControlInput:
     ``history`` holds the last commanded counts sampled every ``history_period_s``, oldest
     first, its last row the command now being executed (so ``history[-1]`` is where a
     bumpless step starts). The tracker pose is None whenever the tracker sample is not valid:
-    never a stale copy.
+    never a stale copy. ``drive_lag_s``: how far the measured counts lag the commanded ones
+    (:class:`controllers.drive_lag.DriveLagEstimator`), None before the robot has moved.
     """
 
     t: float
@@ -125,6 +126,7 @@ class ControlInput:
     tracker_position: FloatArray | None = None   # (3,) task frame, mm
     tracker_rotation: FloatArray | None = None   # (3,3)
     tracker_age_s: float | None = None
+    drive_lag_s: float | None = None             # measured lag behind the commands (None: not yet)
 
     @property
     def commanded_counts(self) -> FloatArray:

@@ -251,12 +251,20 @@ class LearnedController:
     target pose with the command now executing, as in training (:mod:`controllers.learned_io`).
     After a reset every row is solved (inverse kinematics, each row warm-started at the one
     before); a step shifts the rows and solves only the new target.
+
+    ``lead_max_s``: the reference is read ahead by the drives' measured lag
+    (``ControlInput.drive_lag_s``), up to this much; 0 reads it as it is. The model learned
+    the drives of its recording, and drives that follow later at run time cost the turning
+    paths what the lead gives back (:mod:`controllers.drive_lag`).
     """
 
     def __init__(self, model: OnnxModel, ctx: ControlContext, *, name: str | None = None,
-                 max_step_fraction: float = 1.0, blend_s: float = 1.0) -> None:
+                 max_step_fraction: float = 1.0, blend_s: float = 1.0,
+                 lead_max_s: float = 0.0) -> None:
         if not max_step_fraction > 0:
             raise ValueError(f"max_step_fraction must be > 0, got {max_step_fraction!r}")
+        if not lead_max_s >= 0:
+            raise ValueError(f"lead_max_s must be >= 0, got {lead_max_s!r}")
         self.name = name or model.path.stem
         self.kind = model.kind
         self.period_s = model.sample_period_s
@@ -277,6 +285,8 @@ class LearnedController:
         self._bias = np.zeros(io.COUNT_FEATURES)            # bumpless-transfer offset
         self._primed = False                                # the window's rows are built
         self._fade = math.exp(-self.period_s / blend_s) if blend_s > 0 else 0.0
+        self._lead_max_s = lead_max_s
+        self.lead_s = 0.0                                   # the lead of the last window
 
     @property
     def window(self) -> FloatArray:
@@ -290,12 +300,13 @@ class LearnedController:
         target row is solved: one inverse kinematics per step instead of five."""
         w = self._window
         ctx = self._ctx
+        self.lead_s = min(inp.drive_lag_s or 0.0, self._lead_max_s)
         if fresh:
-            poses = [inp.reference.pose(inp.t + dt) for dt in self._pose_dt]
+            poses = [inp.reference.pose(inp.t + self.lead_s + dt) for dt in self._pose_dt]
             start = inp.commanded_counts
         else:
             w[:-1, : io.NOMINAL.stop] = w[1:, : io.NOMINAL.stop]
-            poses = [inp.reference.pose(inp.t + self.period_s)]
+            poses = [inp.reference.pose(inp.t + self.lead_s + self.period_s)]
             start = w[-2, io.NOMINAL]
         rows = slice(io.HISTORY - len(poses), io.HISTORY)
         w[rows, : io.POSE_FEATURES] = io.pose_features(np.array([p for p, _ in poses]),
@@ -380,6 +391,7 @@ class LearnedController:
             "name": self.name, "kind": self.kind, "path": str(self.model.path),
             "sha256": self.model.sha256, "sample_period_s": self.period_s,
             "max_step_fraction": self._max_step_fraction,
+            "lead_max_s": self._lead_max_s, "lead_s": round(self.lead_s, 4),
             "model": {"validation": meta["validation"], "dataset_sha256": meta["dataset_sha256"],
                       "trained_at": meta.get("trained_at"), "code_version": meta["code_version"]},
             "timing": self.timer.summary(), "guard_trips": self.guard_trips,

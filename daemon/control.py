@@ -30,6 +30,7 @@ import numpy as np
 import structlog
 
 from controllers.base import ControlContext, ControlInput, Controller, ControllerError, Reference
+from controllers.drive_lag import DriveLagEstimator
 from controllers.kinematics import KINEMATIC_AXES, FloatArray, counts_to_joints, fk, pose_error
 from controllers.trajectory import CountsPath
 from daemon.config import ControllersConfig
@@ -116,6 +117,7 @@ class ControllerRunner:
         self.divergence = Divergence()
         self.motion: Motion | None = None
         self.history: deque[list[float]] = deque(maxlen=int(HISTORY_S * cfg.runner_hz))
+        self.drive_lag = DriveLagEstimator(ctx.max_counts_per_s)
         self.ticks = 0
         self.late_ticks = 0
         self.fallbacks: list[dict[str, Any]] = []
@@ -225,11 +227,16 @@ class ControllerRunner:
                             measured_counts=np.asarray(measured, dtype=float),
                             history=np.asarray(self.history, dtype=float),
                             history_period_s=self.tick_s, tracker_position=p,
-                            tracker_rotation=R, tracker_age_s=age)
+                            tracker_rotation=R, tracker_age_s=age,
+                            drive_lag_s=self.drive_lag.lag_s)
 
     def _tick(self, now: float) -> None:
-        goals, _ = self.robot.kinematic_commands()
+        goals, measured = self.robot.kinematic_commands()
         self.history.append(goals)
+        if self.robot.state is RobotState.ENABLED and self.robot.streaming:
+            self.drive_lag.update(now, np.asarray(goals), np.asarray(measured, dtype=float))
+        else:                               # holding or stopped: the goals are not a path
+            self.drive_lag.forget_previous()
         self.ticks += 1
         self.last_tick = now
         motion = self.motion
@@ -414,6 +421,7 @@ class ControllerRunner:
             "fallbacks": list(self.fallbacks[-5:]),
             "runner": {"rate_hz": self.cfg.runner_hz, "ticks": self.ticks,
                        "late_ticks": self.late_ticks, "alive": self.alive},
+            "drive_lag_s": self.drive_lag.lag_s,
             "geometry": self.ctx.geometry.to_dict(),
             "limits_counts": {"axes": list(KINEMATIC_AXES),
                               "min": self.ctx.min_counts.tolist(),

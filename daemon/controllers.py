@@ -54,8 +54,9 @@ def load_learned(runner: ControllerRunner, ctx: ControlContext, path: Path,
     for taken in (name, f"{name}_hybrid"):
         if taken in runner.controllers:
             raise ValueError(f"a controller named {taken!r} is already loaded")
-    learned = LearnedController(model, ctx, name=name)
-    feedforward = LearnedController(model, ctx, name=name)
+    lead = runner.cfg.learned_lead_max_s
+    learned = LearnedController(model, ctx, name=name, lead_max_s=lead)
+    feedforward = LearnedController(model, ctx, name=name, lead_max_s=lead)
     hybrid = _with_feedback(feedforward, ctx, "hybrid", f"{name}_hybrid", runner.cfg,
                             saturated=lambda: feedforward.last_step_limited)
     runner.add(learned)

@@ -35,6 +35,8 @@ def test_quick_rectangle_with_the_jacobian_on_the_twin(tmp_path: Path) -> None:
     assert result["runs"] == 1 and result["failures"] == []
     assert doc["run_in_s"] == 5.0                            # --quick: a short tendon run-in
     assert result["run_in"]["seconds"] >= 5.0 and result["run_in"]["slider_travel_mm"] > 0.5
+    lag, = result["run_drive_lag_s"]                         # the daemon measured its drives
+    assert 0.0 < lag < 0.2, lag
     for metrics in (result, result["truth"]):
         for key in ("rmse_pos_mm", "rmse_ori_deg"):
             assert isinstance(metrics[key], float) and math.isfinite(metrics[key])

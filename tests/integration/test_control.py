@@ -231,6 +231,37 @@ def test_a_counts_path_is_followed_through_the_stream(rig, runner) -> None:
     assert _limit_violations(rig) == 0
 
 
+class Recording(Failing):
+    """A working controller that keeps the drive lag of each input it was given."""
+
+    def __init__(self, ctx: ControlContext) -> None:
+        super().__init__(ctx, "recording", fail=False)
+        self.lags: list[float | None] = []
+
+    def step(self, inp):
+        self.lags.append(inp.drive_lag_s)
+        return super().step(inp)
+
+
+def test_the_drives_lag_is_measured_while_streaming_and_handed_to_the_controllers(
+        rig, runner) -> None:
+    assert runner.status()["drive_lag_s"] is None              # nothing has moved yet
+    goals, _ = rig.robot.kinematic_commands()
+    target = np.array(goals) + [20000, -20000, 10000, 0, 500, 100000]
+    path = CountsPath(time.monotonic() + 0.04, np.array([0.0, 1.5]), np.vstack([goals, target]))
+    motion = Motion("move_counts", path=path, settle_s=0.2)
+    runner.start_motion(motion)
+    assert _wait(rig, motion.done, 5.0) and motion.error is None
+    lag = runner.status()["drive_lag_s"]
+    assert lag is not None and 0.0 < lag < 0.2, lag           # the TPDOs trail the goals
+    recording = Recording(runner.ctx)
+    runner.add(recording)
+    assert _wait(rig, runner.request_activate("recording"), 1.0)
+    moved = _move(runner, [1.0, 7.0, 1.0])
+    assert _wait(rig, moved.done, 6.0) and moved.error is None, moved.error
+    assert recording.lags and all(x is not None and 0.0 < x < 0.2 for x in recording.lags)
+
+
 class RefusesToStart(Failing):
     """A model whose warm-up output already trips a guard."""
 

@@ -45,10 +45,11 @@ class LineReference:
         return np.array([t, 2.0 * t, -3.0 * t]), so3_exp([0.1 * t, 0.0, 0.2 * t])
 
 
-def control_input(history: np.ndarray, reference: Any = None, t: float = 10.0) -> ControlInput:
+def control_input(history: np.ndarray, reference: Any = None, t: float = 10.0,
+                  drive_lag_s: float | None = None) -> ControlInput:
     ref = reference if reference is not None else HoldReference(np.zeros(3), np.eye(3))
     return ControlInput(t=t, reference=ref, measured_counts=history[-1], history=history,
-                        history_period_s=HISTORY_PERIOD)
+                        history_period_s=HISTORY_PERIOD, drive_lag_s=drive_lag_s)
 
 
 def at_rest(counts: ArrayLike, rows: int = 200) -> np.ndarray:
@@ -362,6 +363,35 @@ def test_a_step_shifts_the_target_rows_and_solves_only_the_new_one(tmp_path: Pat
     np.testing.assert_array_equal(after[:-1, : io.NOMINAL.stop], before[1:, : io.NOMINAL.stop])
     p, R = ref.pose(0.5 + 2 * PERIOD)
     np.testing.assert_allclose(after[-1, :9], np.concatenate([p, R[:, 0], R[:, 1]]))
+
+
+def pose_rows(ref: LineReference, times: list[float]) -> np.ndarray:
+    return np.array([np.concatenate([p, R[:, 0], R[:, 1]]) for p, R in map(ref.pose, times)])
+
+
+def test_the_reference_is_read_ahead_by_the_drives_lag_up_to_the_lead_limit(
+        tmp_path: Path) -> None:
+    model = load(tmp_path, build.hold_model(build.metadata(CTX)))
+    ctl = LearnedController(model, CTX, lead_max_s=0.05)
+    history, ref, t = at_rest(np.zeros(6)), LineReference(), 0.5
+    ctl.reset(control_input(history, ref, t, drive_lag_s=0.03))
+    rows = [t + 0.03 + PERIOD - (4 - i) * PERIOD for i in range(io.HISTORY)]
+    np.testing.assert_allclose(ctl.window[:, :9], pose_rows(ref, rows))
+    ctl.step(control_input(history, ref, t + PERIOD, drive_lag_s=0.2))     # capped at 0.05
+    np.testing.assert_allclose(ctl.window[-1, :9], pose_rows(ref, [t + 0.05 + 2 * PERIOD])[0])
+    assert ctl.lead_s == 0.05 and ctl.describe()["lead_s"] == 0.05
+    ctl.step(control_input(history, ref, t + 2 * PERIOD, drive_lag_s=None))   # not yet known
+    np.testing.assert_allclose(ctl.window[-1, :9], pose_rows(ref, [t + 3 * PERIOD])[0])
+
+
+def test_without_a_lead_limit_the_drives_lag_is_not_read_ahead(tmp_path: Path) -> None:
+    ctl = controller(tmp_path)
+    history, ref = at_rest(np.zeros(6)), LineReference()
+    ctl.reset(control_input(history, ref, 0.5, drive_lag_s=0.04))
+    rows = [0.5 + PERIOD - (4 - i) * PERIOD for i in range(io.HISTORY)]
+    np.testing.assert_allclose(ctl.window[:, :9], pose_rows(ref, rows))
+    with pytest.raises(ValueError, match="lead_max_s"):
+        LearnedController(ctl.model, CTX, lead_max_s=-0.01)
 
 
 def test_guard_scales_a_small_overshoot_of_the_bending_limit_back_to_it(tmp_path: Path) -> None:

@@ -26,9 +26,24 @@ def test_the_run_in_settles_the_tendons_and_the_numbers_repeat() -> None:
     assert "plant_gru_run_in_travel_mm" not in fresh
 
 
+def test_drives_that_lag_are_measured_and_read_ahead_of() -> None:
+    """With drives 50 ms behind, the estimate finds them and the lead gives back the
+    Lissajous' loss; without lag nothing is estimated and the lead changes nothing."""
+    def bench(lag_s: float, lead_s: float) -> dict:
+        return run_plant_bench([GRU], ["lissajous"], run_in_s=0.0, quick=True,
+                               drive_lag_s=lag_s, lead_max_s=lead_s)
+    key = "plant_gru_lissajous_rmse_pos_mm"
+    prompt, lagging, led = bench(0.0, 0.1), bench(0.05, 0.0), bench(0.05, 0.1)
+    assert prompt["plant_gru_estimated_lag_s"] < 0.005
+    assert prompt[key] == bench(0.0, 0.0)[key]
+    assert 0.04 < led["plant_gru_estimated_lag_s"] < 0.06, led
+    assert led[key] < lagging[key] - 0.03 and lagging[key] > prompt[key], (prompt, lagging, led)
+
+
 @pytest.mark.parametrize("args, message", [
     (["--tasks", "nosuch"], "nosuch"),
     (["--models", str(ROOT / "README.md")], "README.md"),
+    (["--drive-lag-ms", "-5"], "--drive-lag-ms"),
 ])
 def test_a_bad_request_is_a_usage_error(args: list[str], message: str) -> None:
     done = subprocess.run([sys.executable, str(ROOT / "tools" / "bench"), "plant", "--quick",

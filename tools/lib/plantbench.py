@@ -11,11 +11,13 @@ daemon's own controller class and the evaluation's own task paths and metrics:
   the twin is brought home;
 * per leg the robot is brought to the nominal counts of the leg's first pose in 5 s, the
   controller is reset there, and each controller period its command is reached linearly over
-  the period (the drives' profile, without their ~25 ms of following lag);
+  the period (the drives' profile), followed by the drives with a first-order lag
+  (``--drive-lag-ms``, default none; the daemon's drives show 25–50 ms on this VM), whose
+  estimate the controller reads ahead by as in the daemon (:mod:`controllers.drive_lag`);
 * the error is the twin's registered pose (what the Aurora is placed to see) against the
   reference, ten times per period, from the first point sent to the reference's end.
 
-Left out, so these are not the evaluation's numbers: the drives' lag, the tracker's latency,
+Left out, so these are not the evaluation's numbers: the drives' exact dynamics, the tracker's latency,
 noise and field distortion (the daemon's runs read ~0.1–0.3 mm apart, mostly along Y), the
 daemon's timing. Deterministic: the same model gives the same numbers.
 """
@@ -27,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from controllers.base import ControlContext, ControlInput
+from controllers.base import ControlContext, ControlInput, Reference
+from controllers.drive_lag import DriveLagEstimator
 from controllers.kinematics import quaternion_to_matrix
 from controllers.learned_io import nominal_counts
 from controllers.onnx_policy import LearnedController, load_model
@@ -47,18 +50,37 @@ HISTORY_ROWS = 64
 
 
 class Plant:
-    """The twin with the command it was last given."""
+    """The twin behind drives that follow their command with a first-order lag of ``lag_s``
+    (0: at once), the command it was last given and the drives' lag as the daemon's runner
+    estimates it from the same two positions."""
 
-    def __init__(self, twin: Twin) -> None:
+    def __init__(self, twin: Twin, ctx: ControlContext, lag_s: float = 0.0) -> None:
         self.twin = twin
+        self.lag_s = lag_s
         self.counts = np.zeros(6)
+        self.actual = np.zeros(6)
+        self.t = 0.0
+        self.estimator = DriveLagEstimator(ctx.max_counts_per_s)
+
+    def step(self, command: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The drives ``dt`` towards ``command``, then the twin; its (position, quaternion)."""
+        follow = 1.0 - np.exp(-dt / self.lag_s) if self.lag_s > 0 else 1.0
+        self.actual = self.actual + (command - self.actual) * follow
+        self.t += dt
+        self.estimator.update(self.t, command, self.actual)
+        return self.twin.step(self.actual, dt)
 
     def ramp(self, target: np.ndarray, seconds: float, dt: float) -> None:
         """Linearly to ``target`` over ``seconds`` in steps of ``dt``."""
         start, n = self.counts, max(1, int(round(seconds / dt)))
         for i in range(1, n + 1):
-            self.twin.step(start + (target - start) * i / n, dt)
+            self.step(start + (target - start) * i / n, dt)
         self.counts = np.asarray(target, dtype=float)
+
+    def control_input(self, t: float, reference: Reference, history: np.ndarray,
+                      period_s: float) -> ControlInput:
+        return ControlInput(t, reference, self.actual.copy(), history, period_s,
+                            drive_lag_s=self.estimator.lag_s)
 
 
 def run_in(plant: Plant, ctx: ControlContext, dome: Dome, seconds: float, seed: int = 0,
@@ -68,7 +90,7 @@ def run_in(plant: Plant, ctx: ControlContext, dome: Dome, seconds: float, seed: 
     path = CountsPath(0.0, np.concatenate([[0.0], times]), np.vstack([plant.counts, points]))
     travel = slider_travel_mm(plant.counts, points, ctx.counts_per_unit)
     for t in np.arange(dt, times[-1] + dt / 2, dt):
-        plant.twin.step(path.counts(float(t)), dt)
+        plant.step(path.counts(float(t)), dt)
     plant.counts = points[-1]
     plant.ramp(np.zeros(6), MOVE_S, 0.1)
     return travel
@@ -85,14 +107,14 @@ def track(controller: LearnedController, plant: Plant, ctx: ControlContext, task
                                ctx.counts_per_unit, ctx.joint_limits)[0]
         plant.ramp(start, MOVE_S, period)
         history = np.tile(plant.counts, (HISTORY_ROWS, 1))
-        controller.reset(ControlInput(0.0, reference, history[-1], history, period))
+        controller.reset(plant.control_input(0.0, reference, history, period))
         times, measured_p, measured_R = [], [], []
         for k in range(int(np.ceil(leg.times[-1] / period))):
             t = k * period
-            u = controller.step(ControlInput(t, reference, history[-1], history, period))
+            u = controller.step(plant.control_input(t, reference, history, period))
             for j in range(1, SUBSTEPS + 1):
-                p, q = plant.twin.step(history[-1] + (u - history[-1]) * j / SUBSTEPS,
-                                       period / SUBSTEPS)
+                p, q = plant.step(history[-1] + (u - history[-1]) * j / SUBSTEPS,
+                                  period / SUBSTEPS)
                 times.append(t + j * period / SUBSTEPS)
                 measured_p.append(p)
                 measured_R.append(quaternion_to_matrix(q))
@@ -107,20 +129,24 @@ def track(controller: LearnedController, plant: Plant, ctx: ControlContext, task
 
 
 def run_plant_bench(models: list[Path], task_names: list[str], run_in_s: float,
-                    speed_mm_s: float = 4.0, quick: bool = False, seed: int = 0
+                    speed_mm_s: float = 4.0, quick: bool = False, seed: int = 0,
+                    drive_lag_s: float = 0.0, lead_max_s: float | None = None
                     ) -> dict[str, Any]:
     """Flat results: ``plant_{model}_{task}_{rmse_pos_mm,rmse_ori_deg}`` per model and task,
     each model on a fresh twin (config/sim.toml's seed) run in once; ``quick``: the
-    evaluation's ``--quick`` paths."""
+    evaluation's ``--quick`` paths; ``drive_lag_s``: the drives' first-order lag;
+    ``lead_max_s``: the controllers' (default: config/sim.toml's)."""
     tasks = [build(name, speed_mm_s, quick) for name in task_names]   # ValueError: unknown
     config = load_config(ROOT / "config" / "sim.toml")
     ctx = ControlContext.from_config(config)
     dome = Dome(config.safety.dome_radius_mm, config.safety.dome_height_mm)
+    lead = config.controllers.learned_lead_max_s if lead_max_s is None else lead_max_s
     results: dict[str, Any] = {"plant_run_in_s": run_in_s, "plant_speed_mm_s": speed_mm_s,
-                               "plant_quick": int(quick)}
+                               "plant_quick": int(quick), "plant_drive_lag_s": drive_lag_s,
+                               "plant_lead_max_s": lead}
     for path in models:
-        controller = LearnedController(load_model(path, ctx), ctx)
-        plant = Plant(Twin(TwinParams.from_toml(), config.sim.seed))
+        controller = LearnedController(load_model(path, ctx), ctx, lead_max_s=lead)
+        plant = Plant(Twin(TwinParams.from_toml(), config.sim.seed), ctx, drive_lag_s)
         if run_in_s > 0:
             results[f"plant_{path.stem}_run_in_travel_mm"] = round(
                 run_in(plant, ctx, dome, run_in_s, seed), 1)
@@ -128,4 +154,6 @@ def run_plant_bench(models: list[Path], task_names: list[str], run_in_s: float,
             metrics = summarize(track(controller, plant, ctx, task))
             for key in ("rmse_pos_mm", "rmse_ori_deg"):
                 results[f"plant_{path.stem}_{task.name}_{key}"] = metrics[key]
+        lag = plant.estimator.lag_s
+        results[f"plant_{path.stem}_estimated_lag_s"] = None if lag is None else round(lag, 4)
     return results

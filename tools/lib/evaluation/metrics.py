@@ -99,6 +99,12 @@ def _vs_both(runs: list[RunRecord], label: str | None = None) -> dict[str, Any]:
             "truth": truth if truth["samples"] else None}
 
 
+def _last_lag(run: RunRecord) -> float | None:
+    """The daemon's drive-lag estimate at the end of the run's last leg that reported one."""
+    lags = [rec.drive_lag_s for rec in run.legs if rec.drive_lag_s is not None]
+    return round(lags[-1], 4) if lags else None
+
+
 def result_entry(controller: str, kind: str, runs: list[RunRecord]) -> dict[str, Any]:
     """One ``results`` item of the JSON (docs/evaluate.md): the contract's keys vs the
     tracker, the same vs the truth under ``truth``, per point for task B."""
@@ -111,6 +117,7 @@ def result_entry(controller: str, kind: str, runs: list[RunRecord]) -> dict[str,
     entry.update({"tracker_invalid": window - entry["samples"],
                   "run_rmse_pos_mm": [m["rmse_pos_mm"] for m in per_run],
                   "run_rmse_ori_deg": [m["rmse_ori_deg"] for m in per_run],
+                  "run_drive_lag_s": [_last_lag(r) for r in ok],
                   "failures": [r.problem for r in runs if r.problem is not None]})
     labels = [leg.label for leg in task.legs if leg.label]
     if labels:

@@ -53,6 +53,7 @@ class LegRecord:
     truth_p: FloatArray
     truth_R: FloatArray
     controller: str | None     # the motion's controller at its end (a fallback shows here)
+    drive_lag_s: float | None = None   # the daemon's estimate of the drives' lag at its end
 
 
 @dataclass
@@ -249,7 +250,8 @@ class Runner:
         if "error" in outcome:
             raise outcome["error"]
         self._last_target = (leg.positions[-1], leg.rotations[-1])
-        motion = self.client.call("status")["controller"].get("motion") or {}
+        controller = self.client.call("status")["controller"]
+        motion = controller.get("motion") or {}
         t0 = motion.get("reference_t0")
         if motion.get("label") != "track" or t0 is None:
             raise EvaluationError("the daemon reports no controller.motion.reference_t0 for the "
@@ -257,4 +259,4 @@ class Runner:
         return LegRecord(leg, float(t0), np.array(t),
                          np.array([p for p, _ in tracker]), np.array([R for _, R in tracker]),
                          np.array([p for p, _ in truth]), np.array([R for _, R in truth]),
-                         outcome["reply"].get("controller"))
+                         outcome["reply"].get("controller"), controller.get("drive_lag_s"))
