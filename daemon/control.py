@@ -407,6 +407,7 @@ class ControllerRunner:
     # ------------------------------------------------------------------- status
     def status(self) -> dict[str, Any]:
         active, shadow, motion = self.active, self.shadow, self.motion
+        lag = self.drive_lag.lag_s
         return {
             "active": None if active is None else active.name,
             "kind": None if active is None else active.kind,
@@ -421,7 +422,7 @@ class ControllerRunner:
             "fallbacks": list(self.fallbacks[-5:]),
             "runner": {"rate_hz": self.cfg.runner_hz, "ticks": self.ticks,
                        "late_ticks": self.late_ticks, "alive": self.alive},
-            "drive_lag_s": self.drive_lag.lag_s,
+            "drive_lag_s": None if lag is None else round(lag, 4),
             "geometry": self.ctx.geometry.to_dict(),
             "limits_counts": {"axes": list(KINEMATIC_AXES),
                               "min": self.ctx.min_counts.tolist(),

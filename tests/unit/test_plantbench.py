@@ -38,6 +38,8 @@ def test_drives_that_lag_are_measured_and_read_ahead_of() -> None:
     assert prompt[key] == bench(0.0, 0.0)[key]
     assert 0.04 < led["plant_gru_estimated_lag_s"] < 0.06, led
     assert led[key] < lagging[key] - 0.03 and lagging[key] > prompt[key], (prompt, lagging, led)
+    truth = prompt["plant_gru_lissajous_truth_rmse_pos_mm"]    # the registration apart
+    assert truth != prompt[key] and abs(truth - prompt[key]) < 0.3, prompt
 
 
 @pytest.mark.parametrize("args, message", [

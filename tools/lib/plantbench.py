@@ -14,8 +14,10 @@ daemon's own controller class and the evaluation's own task paths and metrics:
   the period (the drives' profile), followed by the drives with a first-order lag
   (``--drive-lag-ms``, default none; the daemon's drives show 25–50 ms on this VM), whose
   estimate the controller reads ahead by as in the daemon (:mod:`controllers.drive_lag`);
-* the error is the twin's registered pose (what the Aurora is placed to see) against the
-  reference, ten times per period, from the first point sent to the reference's end.
+* the error is the twin's registered pose (what the Aurora is placed to see, without its
+  latency, distortion and noise) against the reference, ten times per period, from the
+  first point sent to the reference's end; and the twin's truth against it, as the
+  evaluation's ``truth`` (on the Lissajous the two differ by ~0.06 mm: the registration).
 
 Left out, so these are not the evaluation's numbers: the drives' exact dynamics, the tracker's latency,
 noise and field distortion (the daemon's runs read ~0.1–0.3 mm apart, mostly along Y), the
@@ -97,10 +99,11 @@ def run_in(plant: Plant, ctx: ControlContext, dome: Dome, seconds: float, seed: 
 
 
 def track(controller: LearnedController, plant: Plant, ctx: ControlContext, task: Task
-          ) -> Errors:
-    """The task's legs in closed loop; errors vs the twin's registered pose."""
+          ) -> tuple[Errors, Errors]:
+    """The task's legs in closed loop; errors vs the twin's registered pose (what the
+    models were trained to reach) and vs its truth (as the evaluation's ``truth``)."""
     period = controller.period_s
-    parts = []
+    registered, truth = [], []
     for leg in task.legs:
         reference = leg.reference(0.0)
         start = nominal_counts(leg.positions[:1], leg.rotations[:1], ctx.geometry,
@@ -108,31 +111,33 @@ def track(controller: LearnedController, plant: Plant, ctx: ControlContext, task
         plant.ramp(start, MOVE_S, period)
         history = np.tile(plant.counts, (HISTORY_ROWS, 1))
         controller.reset(plant.control_input(0.0, reference, history, period))
-        times, measured_p, measured_R = [], [], []
+        times, seen, true = [], [], []
         for k in range(int(np.ceil(leg.times[-1] / period))):
             t = k * period
             u = controller.step(plant.control_input(t, reference, history, period))
             for j in range(1, SUBSTEPS + 1):
-                p, q = plant.step(history[-1] + (u - history[-1]) * j / SUBSTEPS,
-                                  period / SUBSTEPS)
+                seen.append(plant.step(history[-1] + (u - history[-1]) * j / SUBSTEPS,
+                                       period / SUBSTEPS))
+                true.append(plant.twin.last_true)
                 times.append(t + j * period / SUBSTEPS)
-                measured_p.append(p)
-                measured_R.append(quaternion_to_matrix(q))
             plant.counts = u
             history = np.vstack([history[1:], u])
         keep = np.array(times) >= leg.times[0]
         poses = [reference.pose(float(t)) for t in np.array(times)[keep]]
-        parts.append(pose_errors(np.array([p for p, _ in poses]),
-                                 np.array([R for _, R in poses]),
-                                 np.array(measured_p)[keep], np.array(measured_R)[keep]))
-    return Errors.concat(parts)
+        p_ref, R_ref = np.array([p for p, _ in poses]), np.array([R for _, R in poses])
+        for errors, samples in ((registered, seen), (truth, true)):
+            kept = [s for s, k in zip(samples, keep) if k]
+            errors.append(pose_errors(p_ref, R_ref, np.array([p for p, _ in kept]),
+                                      np.array([quaternion_to_matrix(q) for _, q in kept])))
+    return Errors.concat(registered), Errors.concat(truth)
 
 
 def run_plant_bench(models: list[Path], task_names: list[str], run_in_s: float,
                     speed_mm_s: float = 4.0, quick: bool = False, seed: int = 0,
                     drive_lag_s: float = 0.0, lead_max_s: float | None = None
                     ) -> dict[str, Any]:
-    """Flat results: ``plant_{model}_{task}_{rmse_pos_mm,rmse_ori_deg}`` per model and task,
+    """Flat results: ``plant_{model}_{task}_{rmse_pos_mm,rmse_ori_deg}`` per model and task
+    (``_truth_`` before the metric: against the twin's truth),
     each model on a fresh twin (config/sim.toml's seed) run in once; ``quick``: the
     evaluation's ``--quick`` paths; ``drive_lag_s``: the drives' first-order lag;
     ``lead_max_s``: the controllers' (default: config/sim.toml's)."""
@@ -151,9 +156,10 @@ def run_plant_bench(models: list[Path], task_names: list[str], run_in_s: float,
             results[f"plant_{path.stem}_run_in_travel_mm"] = round(
                 run_in(plant, ctx, dome, run_in_s, seed), 1)
         for task in tasks:
-            metrics = summarize(track(controller, plant, ctx, task))
+            registered, truth = (summarize(e) for e in track(controller, plant, ctx, task))
             for key in ("rmse_pos_mm", "rmse_ori_deg"):
-                results[f"plant_{path.stem}_{task.name}_{key}"] = metrics[key]
+                results[f"plant_{path.stem}_{task.name}_{key}"] = registered[key]
+                results[f"plant_{path.stem}_{task.name}_truth_{key}"] = truth[key]
         lag = plant.estimator.lag_s
         results[f"plant_{path.stem}_estimated_lag_s"] = None if lag is None else round(lag, 4)
     return results
