@@ -220,13 +220,19 @@ def test_jog_of_a_kinematic_axis_is_refused_during_a_motion(rig, runner) -> None
     assert _wait(rig, motion.done, 6.0)
 
 
-def test_a_counts_path_is_followed_through_the_stream(rig, runner) -> None:
+def _follow_counts_path(rig, runner: ControllerRunner) -> np.ndarray:
+    """A 1.5 s motor-space path from the present goals, followed to its end; its target."""
     goals, _ = rig.robot.kinematic_commands()
     target = np.array(goals) + [20000, -20000, 10000, 0, 500, 100000]
     path = CountsPath(time.monotonic() + 0.04, np.array([0.0, 1.5]), np.vstack([goals, target]))
     motion = Motion("move_counts", path=path, settle_s=0.2)
     runner.start_motion(motion)
     assert _wait(rig, motion.done, 5.0) and motion.error is None
+    return target
+
+
+def test_a_counts_path_is_followed_through_the_stream(rig, runner) -> None:
+    target = _follow_counts_path(rig, runner)
     assert rig.robot.kinematic_commands()[0] == pytest.approx(list(target), abs=2)
     assert _limit_violations(rig) == 0
 
@@ -246,12 +252,7 @@ class Recording(Failing):
 def test_the_drives_lag_is_measured_while_streaming_and_handed_to_the_controllers(
         rig, runner) -> None:
     assert runner.status()["drive_lag_s"] is None              # nothing has moved yet
-    goals, _ = rig.robot.kinematic_commands()
-    target = np.array(goals) + [20000, -20000, 10000, 0, 500, 100000]
-    path = CountsPath(time.monotonic() + 0.04, np.array([0.0, 1.5]), np.vstack([goals, target]))
-    motion = Motion("move_counts", path=path, settle_s=0.2)
-    runner.start_motion(motion)
-    assert _wait(rig, motion.done, 5.0) and motion.error is None
+    _follow_counts_path(rig, runner)
     lag = runner.status()["drive_lag_s"]
     assert lag is not None and 0.0 < lag < 0.2, lag           # the TPDOs trail the goals
     recording = Recording(runner.ctx)
