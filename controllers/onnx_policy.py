@@ -241,6 +241,9 @@ BENDING_MARGIN_DEG = 10.0
 #: Scaled back to this far inside the limit, so that rounding to counts and the cycle's
 #: interpolation never land a hair past it (the cycle's own bending check would count that).
 BENDING_INSET_DEG = 0.05
+#: A change of the drives' lag estimate by more than this rebuilds the window's pose rows
+#: with the new lead (smaller changes keep the lead, so the rows stay one period apart).
+LEAD_REBUILD_S = 0.002
 
 
 class LearnedController:
@@ -253,9 +256,10 @@ class LearnedController:
     before); a step shifts the rows and solves only the new target.
 
     ``lead_max_s``: the reference is read ahead by the drives' measured lag
-    (``ControlInput.drive_lag_s``), up to this much; 0 reads it as it is. The model learned
-    the drives of its recording, and drives that follow later at run time cost the turning
-    paths what the lead gives back (:mod:`controllers.drive_lag`).
+    (``ControlInput.drive_lag_s``), up to this much; 0 reads it as it is. A command takes
+    effect only as fast as the drives follow it, which costs the turning paths what the
+    lead gives back (:mod:`controllers.drive_lag`). All rows are read with one lead; when
+    the estimate moves by more than ``LEAD_REBUILD_S`` the window is rebuilt with the new one.
     """
 
     def __init__(self, model: OnnxModel, ctx: ControlContext, *, name: str | None = None,
@@ -300,7 +304,9 @@ class LearnedController:
         target row is solved: one inverse kinematics per step instead of five."""
         w = self._window
         ctx = self._ctx
-        self.lead_s = min(inp.drive_lag_s or 0.0, self._lead_max_s)
+        lead = min(inp.drive_lag_s or 0.0, self._lead_max_s)
+        if fresh or abs(lead - self.lead_s) > LEAD_REBUILD_S:
+            fresh, self.lead_s = True, lead         # every row read with the same lead
         if fresh:
             poses = [inp.reference.pose(inp.t + self.lead_s + dt) for dt in self._pose_dt]
             start = inp.commanded_counts

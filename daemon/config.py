@@ -181,7 +181,7 @@ class ControllersConfig:
     models_dir: str = _spec("", doc="ONNX models loaded at start, relative to this file; empty = none")
     move_settle_s: float = _spec(0.3, lo=0.0, hi=10.0, doc="move_to keeps control this long "
                                  "after the reference ends")
-    learned_lead_max_s: float = _spec(0.1, lo=0.0, hi=0.5, doc="learned controllers read the "
+    learned_lead_max_s: float = _spec(0.1, lo=0.0, hi=0.2, doc="learned controllers read the "
                                       "reference ahead by the drives' measured lag, up to "
                                       "this; 0 = not at all (controllers/drive_lag.py)")
 

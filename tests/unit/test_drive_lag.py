@@ -71,15 +71,25 @@ def test_the_estimate_is_kept_while_the_robot_is_still() -> None:
 def test_a_jump_of_the_command_and_a_gap_in_the_samples_are_left_out() -> None:
     est = DriveLagEstimator(LIMITS)
     end = feed(est, 20.0, lambda t: commanded(t - 0.03))
-    before = est.lag_s
+    before, samples = est.lag_s, est.samples
     jumped = commanded(end) + 0.5 * LIMITS                 # 25 limits' worth in one tick
     est.update(end + TICK, jumped, commanded(end))
     assert est.lag_s == before
     est.update(end + 1.0, commanded(end), commanded(end) - 0.3 * LIMITS)   # 1 s later
     assert est.lag_s == before
-    est.update(end + 1.0 + TICK, np.full(6, np.nan), commanded(end))
-    est.update(end + 1.0 + 2 * TICK, commanded(end), np.full(6, np.nan))
-    assert est.lag_s == before
+    est.update(end + 1.0 + TICK, np.full(6, np.nan), commanded(end))       # a bad command
+    est.update(end + 1.0 + 2 * TICK, commanded(end), commanded(end))
+    est.update(end + 1.0 + 3 * TICK, commanded(end + TICK), np.full(6, np.nan))  # bad reading
+    assert est.lag_s == before and est.samples == samples
+
+
+def test_a_motion_needs_a_few_samples_before_it_sets_the_estimate() -> None:
+    est = DriveLagEstimator(LIMITS)
+    for k in range(10):                       # 0.2 s of fast motion
+        est.update(k * TICK, commanded(k * TICK), commanded(k * TICK - 0.03))
+    assert est.lag_s is None
+    feed(est, 1.0, lambda t: commanded(t - 0.03), t0=10 * TICK)
+    assert est.lag_s == pytest.approx(0.03, rel=0.1)
 
 
 def test_forget_previous_starts_a_new_stretch() -> None:

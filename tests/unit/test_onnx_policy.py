@@ -374,14 +374,18 @@ def test_the_reference_is_read_ahead_by_the_drives_lag_up_to_the_lead_limit(
     model = load(tmp_path, build.hold_model(build.metadata(CTX)))
     ctl = LearnedController(model, CTX, lead_max_s=0.05)
     history, ref, t = at_rest(np.zeros(6)), LineReference(), 0.5
+
+    def rows(now: float, lead: float) -> np.ndarray:
+        return pose_rows(ref, [now + lead + PERIOD - (4 - i) * PERIOD for i in range(io.HISTORY)])
     ctl.reset(control_input(history, ref, t, drive_lag_s=0.03))
-    rows = [t + 0.03 + PERIOD - (4 - i) * PERIOD for i in range(io.HISTORY)]
-    np.testing.assert_allclose(ctl.window[:, :9], pose_rows(ref, rows))
-    ctl.step(control_input(history, ref, t + PERIOD, drive_lag_s=0.2))     # capped at 0.05
-    np.testing.assert_allclose(ctl.window[-1, :9], pose_rows(ref, [t + 0.05 + 2 * PERIOD])[0])
+    np.testing.assert_allclose(ctl.window[:, :9], rows(t, 0.03))
+    ctl.step(control_input(history, ref, t + PERIOD, drive_lag_s=0.031))   # within 2 ms: kept
+    np.testing.assert_allclose(ctl.window[:, :9], rows(t + PERIOD, 0.03))
+    ctl.step(control_input(history, ref, t + 2 * PERIOD, drive_lag_s=0.2))  # capped, rebuilt
+    np.testing.assert_allclose(ctl.window[:, :9], rows(t + 2 * PERIOD, 0.05))
     assert ctl.lead_s == 0.05 and ctl.describe()["lead_s"] == 0.05
-    ctl.step(control_input(history, ref, t + 2 * PERIOD, drive_lag_s=None))   # not yet known
-    np.testing.assert_allclose(ctl.window[-1, :9], pose_rows(ref, [t + 3 * PERIOD])[0])
+    ctl.step(control_input(history, ref, t + 3 * PERIOD, drive_lag_s=None))  # not known: none
+    np.testing.assert_allclose(ctl.window[:, :9], rows(t + 3 * PERIOD, 0.0))
 
 
 def test_without_a_lead_limit_the_drives_lag_is_not_read_ahead(tmp_path: Path) -> None:

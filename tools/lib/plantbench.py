@@ -12,7 +12,7 @@ daemon's own controller class and the evaluation's own task paths and metrics:
 * per leg the robot is brought to the nominal counts of the leg's first pose in 5 s, the
   controller is reset there, and each controller period its command is reached linearly over
   the period (the drives' profile), followed by the drives with a first-order lag
-  (``--drive-lag-ms``, default none; the daemon's drives show 25–50 ms on this VM), whose
+  (``--drive-lag-ms``, default none; the daemon's drives show 9–32 ms on this VM), whose
   estimate the controller reads ahead by as in the daemon (:mod:`controllers.drive_lag`);
 * the error is the twin's registered pose (what the Aurora is placed to see, without its
   latency, distortion and noise) against the reference, ten times per period, from the
@@ -64,20 +64,26 @@ class Plant:
         self.t = 0.0
         self.estimator = DriveLagEstimator(ctx.max_counts_per_s)
 
-    def step(self, command: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """The drives ``dt`` towards ``command``, then the twin; its (position, quaternion)."""
+    def step(self, command: np.ndarray, dt: float, estimate: bool = True
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """The drives ``dt`` towards ``command``, then the twin; its (position, quaternion).
+        The drives' lag is stepped at ``dt``: a lag of τ reads as ~τ - dt/2 (45 ms for
+        50 ms at the tracking's 10 ms steps)."""
         follow = 1.0 - np.exp(-dt / self.lag_s) if self.lag_s > 0 else 1.0
         self.actual = self.actual + (command - self.actual) * follow
         self.t += dt
-        self.estimator.update(self.t, command, self.actual)
+        if estimate:
+            self.estimator.update(self.t, command, self.actual)
         return self.twin.step(self.actual, dt)
 
     def ramp(self, target: np.ndarray, seconds: float, dt: float) -> None:
-        """Linearly to ``target`` over ``seconds`` in steps of ``dt``."""
+        """Linearly to ``target`` over ``seconds`` in steps of ``dt``; not estimated from
+        (the daemon's moves between legs are, but at its runner's 20 ms, not these steps)."""
         start, n = self.counts, max(1, int(round(seconds / dt)))
         for i in range(1, n + 1):
-            self.step(start + (target - start) * i / n, dt)
+            self.step(start + (target - start) * i / n, dt, estimate=False)
         self.counts = np.asarray(target, dtype=float)
+        self.estimator.forget_previous()
 
     def control_input(self, t: float, reference: Reference, history: np.ndarray,
                       period_s: float) -> ControlInput:
@@ -160,6 +166,6 @@ def run_plant_bench(models: list[Path], task_names: list[str], run_in_s: float,
             for key in ("rmse_pos_mm", "rmse_ori_deg"):
                 results[f"plant_{path.stem}_{task.name}_{key}"] = registered[key]
                 results[f"plant_{path.stem}_{task.name}_truth_{key}"] = truth[key]
-        lag = plant.estimator.lag_s
-        results[f"plant_{path.stem}_estimated_lag_s"] = None if lag is None else round(lag, 4)
+        if plant.estimator.lag_s is not None:           # the keys are numbers (CONTRACT.md)
+            results[f"plant_{path.stem}_estimated_lag_s"] = round(plant.estimator.lag_s, 4)
     return results
