@@ -97,10 +97,9 @@ def test_bad_requests_get_errors_and_change_nothing(daemon_sim) -> None:
     assert daemon_sim.call("status")["state"] == before      # the other client is unaffected
 
 
-def test_a_waited_jog_cut_short_by_a_fault_answers_with_the_fault(daemon_sim) -> None:
-    arm(daemon_sim)
-    daemon_sim.call("reset")
-    daemon_sim.call("enable")
+def _jog_faulted_under_way(daemon_sim) -> dict:
+    """A waited 600 000-count jog of the translation axis whose drive faults once it is under
+    way; the jog's outcome (``result`` or ``error``) and where the axis ended."""
     outcome: dict = {}
 
     def jog() -> None:
@@ -110,14 +109,33 @@ def test_a_waited_jog_cut_short_by_a_fault_answers_with_the_fault(daemon_sim) ->
                                                        "wait": True}, timeout=60.0)
             except ApiError as exc:
                 outcome["error"] = exc
+    start = daemon_sim.call("status")["axes"][5]["position_counts"]
     mover = threading.Thread(target=jog)
     mover.start()
     for _ in range(5000):                             # until the slider is under way
         axis = daemon_sim.call("status")["axes"][5]
-        if abs(axis["position_counts"]) > 20000:
+        if abs(axis["position_counts"] - start) > 20000:
             break
     daemon_sim.call("sim.fault", {"kind": "drive_fault", "node": 6})
     mover.join(60.0)
+    outcome["travel"] = daemon_sim.call("status")["axes"][5]["position_counts"] - start
+    return outcome
+
+
+def test_a_waited_jog_cut_short_by_a_fault_answers_with_the_fault(daemon_sim) -> None:
+    arm(daemon_sim)
+    daemon_sim.call("reset")
+    daemon_sim.call("enable")
+    for _ in range(3):
+        outcome = _jog_faulted_under_way(daemon_sim)
+        if "result" not in outcome or outcome["travel"] < 599_000:
+            break
+        # The jog (2.7 s) was over before the fault landed: the host stalled the test for
+        # that long, and the case was not tried. Back to the start and again.
+        daemon_sim.call("reset")
+        daemon_sim.call("enable")
+        daemon_sim.call("jog", {"axis": "translation", "counts": -600000, "wait": True},
+                        timeout=60.0)
     assert "error" in outcome, outcome                # not "done" halfway
     assert outcome["error"].code == -32006
     assert "jog of translation ended: the robot is FAULT" in str(outcome["error"])
