@@ -118,20 +118,30 @@ def _fail(message: str) -> int:
     return USAGE_ERROR
 
 
+def prepare(data: str | Path, config: str | Path, max_samples: int | None = None,
+            pose_delay_s: float | None = None
+            ) -> tuple[Dataset, ControlContext, Split, dict[str, float | bool]]:
+    """The dataset, the config's control context, the split windows and the pose pairing
+    (``pose_delay_s`` None: estimated from the data). ValueError on an unusable dataset."""
+    ds = truncate(load(data), max_samples)
+    ctx = ControlContext.from_config(load_config(config))
+    estimated = pose_delay_s is None
+    delay = estimate_pose_delay(ds, ctx) if estimated else pose_delay_s
+    split = split_blocks(dataset_windows(with_pose_delay(ds, delay), ctx), len(ds))
+    return ds, ctx, split, {"seconds": delay, "estimated": estimated}
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
     if args.ablation and args.ensemble > 1:
         return _fail("--ensemble does not apply to --ablation (its rows are single models)")
     try:
-        ds = truncate(load(args.data), args.max_samples)
-        ctx = ControlContext.from_config(load_config(args.config))
-        estimated = args.pose_delay_s is None
-        delay = estimate_pose_delay(ds, ctx) if estimated else args.pose_delay_s
-        args.pose_delay = {"seconds": delay, "estimated": estimated}
-        split = split_blocks(dataset_windows(with_pose_delay(ds, delay), ctx), len(ds))
+        ds, ctx, split, args.pose_delay = prepare(args.data, args.config, args.max_samples,
+                                                  args.pose_delay_s)
     except ValueError as exc:
         return _fail(str(exc))
+    delay, estimated = args.pose_delay["seconds"], args.pose_delay["estimated"]
     out = Path(args.out)
     folder = _ablation_json(args).parent if args.ablation else out
     try:
