@@ -33,6 +33,8 @@ def _with_feedback(inner: Controller, ctx: ControlContext, kind: str, name: str,
                            max_offset_mm=cfg.feedback_max_offset_mm,
                            max_offset_deg=cfg.feedback_max_offset_deg,
                            error="model" if kind == "jacobian_cl" else "tracking",
+                           max_ref_speed_mm_s=cfg.feedback_max_ref_speed_mm_s,
+                           max_ref_rate_deg_s=cfg.feedback_max_ref_rate_deg_s,
                            saturated=saturated)
 
 
