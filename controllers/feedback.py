@@ -74,7 +74,7 @@ class TrackerFeedback:
                  max_offset_mm: float = 5.0, max_offset_deg: float = 10.0,
                  max_age_s: float = 0.1, max_rate_mm_s: float = 2.0,
                  max_rate_deg_s: float = 4.0, error: str = "model",
-                 max_ref_speed_mm_s: float = 8.0, max_ref_rate_deg_s: float = 5.0,
+                 max_ref_speed_mm_s: float = 8.0, max_ref_rate_deg_s: float = 30.0,
                  saturated: Callable[[], bool] | None = None) -> None:
         if not 0.0 < gain < 1.0:
             raise ValueError(f"gain must be in (0, 1), got {gain}")

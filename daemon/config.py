@@ -178,8 +178,8 @@ class ControllersConfig:
     feedback_max_offset_deg: float = _spec(10.0, lo=0.0, hi=90.0)
     feedback_max_ref_speed_mm_s: float = _spec(8.0, lo=0.0, hi=100.0, doc="the hybrids "
                                                "integrate only while the reference is slower")
-    feedback_max_ref_rate_deg_s: float = _spec(5.0, lo=0.0, hi=360.0, doc="... and turns "
-                                               "slower than this")
+    feedback_max_ref_rate_deg_s: float = _spec(30.0, lo=0.0, hi=360.0, doc="... and turns "
+                                               "slower than this (task B peaks at 28°/s)")
     deadline_periods: float = _spec(5.0, lo=1.5, hi=100.0, doc="a controller feeding no target "
                                     "for this many of its periods (+0.2 s) latches FAULT")
     models_dir: str = _spec("", doc="ONNX models loaded at start, relative to this file; empty = none")
