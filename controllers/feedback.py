@@ -28,11 +28,15 @@ time, so that pose is what was being commanded then). Safety of the loop:
 * while the feed-forward reports its last command held at a limit (``saturated``, e.g. a
   learned model scaled back to the bending limit), the offset may shrink but not grow: the
   error it cannot remove is not wound up, to be unwound slowly once the pose is reachable;
-* ``error="tracking"`` integrates only while the reference is slow (``max_ref_speed_mm_s``,
-  ``max_ref_rate_deg_s`` over the ``REF_RATE_SPAN_S`` before the sample): while it moves
-  fast the tracking error is mostly the loop's lag (tracker, drives, controller period),
-  which changes direction with the motion, and integrating it overshoots (task B's 15°
-  orientation steps: the hybrid was 1.68 mm / 4.72° against the GRU's 1.24 mm / 3.93°; 1.20 / 3.48 with the gate).
+* ``error="tracking"`` integrates only while the reference is slow enough
+  (``max_ref_speed_mm_s``, ``max_ref_rate_deg_s`` over the ``REF_RATE_SPAN_S`` before the
+  sample): while it moves fast the tracking error is mostly the loop's lag (tracker, drives,
+  controller period), which changes direction with the motion, and integrating it
+  overshoots. Where the limit lies was measured on task B's 15° orientation steps (peak
+  28°/s): before the learned controllers read ahead by the drives' lag, integrating through
+  them made the hybrid worse (1.68 mm / 4.72° against the GRU's 1.24 / 3.93; a 5°/s gate gave
+  1.20 / 3.48); reading ahead, the same gate left it at 1.19 / 3.04 and a 30°/s one, which
+  integrates through the steps, gave 0.75 / 2.40 (gru_ens3_hybrid, two daemon runs each).
 """
 
 from __future__ import annotations
