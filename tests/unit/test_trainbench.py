@@ -1,5 +1,5 @@
 """tools/bench train: the training loop's epochs timed on a recorded dataset, one number per
-epoch, through the command line; a missing dataset is a usage error that writes nothing."""
+epoch, through the command line; a bad request is a usage error that writes nothing."""
 
 from __future__ import annotations
 
@@ -8,6 +8,8 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 from tools.lib.toolenv import ROOT
 
@@ -29,9 +31,18 @@ def test_every_epoch_is_timed_on_the_datasets_training_split(tmp_path: Path) -> 
     assert "train_dataset" not in r                  # the JSON is numeric (docs/bench.md)
 
 
-def test_a_missing_dataset_is_a_usage_error(tmp_path: Path) -> None:
+@pytest.mark.parametrize("args, message", [
+    (["--data", "nosuch.npz"], "nosuch.npz"),
+    (["--epochs", "0"], "--epochs"),
+    (["--threads", "0"], "--threads"),
+    (["--max-samples", "0"], "--max-samples"),
+    (["--hidden", "many"], "--hidden"),
+    (["--kind", "rnn"], "--kind"),
+])
+def test_a_bad_request_is_a_usage_error_that_writes_nothing(args: list[str], message: str,
+                                                            tmp_path: Path) -> None:
     out = tmp_path / "train.json"
-    done = subprocess.run([*BENCH, "--data", str(tmp_path / "nosuch.npz"), "--json", str(out)],
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 2 and "nosuch.npz" in done.stderr, done.stderr[-2000:]
+    done = subprocess.run([*BENCH, *args, "--json", str(out)], capture_output=True, text=True,
+                          timeout=120, cwd=tmp_path)
+    assert done.returncode == 2 and message in done.stderr, done.stderr[-2000:]
     assert not out.exists()

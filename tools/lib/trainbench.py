@@ -2,8 +2,8 @@
 4 x 128, batch 64) on a recorded dataset, with the training code's own loop.
 
 Why a benchmark and not the model cards' mean: a card averages one whole training, and on a
-shared 2-core VM that mean moved between 4.4 and 8.6 s for the same model and data with the
-neighbours' load. This runs ``tools.lib.training.loop.fit`` as ``tools/train`` does (the
+shared 2-core VM that mean moved between 4.4 and 8.6 s for the same code, model and data with
+the neighbours' load. This runs ``tools.lib.training.loop.fit`` as ``tools/train`` does (the
 dataset prepared alike, the history perturbation drawn afresh every epoch, the validation
 pass that early stopping needs), never stopping early, and reports the spread of the epochs,
 so one run can be compared with another and with the target (<= 5 s on 2 cores).
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tools.lib.training.cli import prepare
+from tools.lib.training.data import prepare
 from tools.lib.training.loop import TrainConfig, train_model
 from tools.lib.toolenv import ROOT
 

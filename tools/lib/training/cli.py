@@ -14,14 +14,13 @@ import numpy as np
 import torch
 
 from controllers.base import ControlContext
-from controllers.dataset import Dataset, load
-from daemon.config import load_config
+from controllers.dataset import Dataset
 from controllers.learned_io import KINDS
 from tools.lib.training.ablation import markdown_table, run_ablation, write_ablation
 from tools.lib.training.card import write_model_card
-from tools.lib.training.data import Split, dataset_windows, split_blocks, truncate
+from tools.lib.training.data import Split, prepare
 from tools.lib.training.export import build_metadata, export_onnx, probe_batch
-from tools.lib.training.latency import MAX_DELAY_S, estimate_pose_delay, with_pose_delay
+from tools.lib.training.latency import MAX_DELAY_S
 from tools.lib.training.loop import TrainConfig, member_seeds, train_ensemble
 from tools.lib.training.plotting import loss_curve
 from tools.lib.toolenv import ROOT
@@ -116,19 +115,6 @@ def build_parser() -> argparse.ArgumentParser:
 def _fail(message: str) -> int:
     print(f"{PROG}: {message}", file=sys.stderr)
     return USAGE_ERROR
-
-
-def prepare(data: str | Path, config: str | Path, max_samples: int | None = None,
-            pose_delay_s: float | None = None
-            ) -> tuple[Dataset, ControlContext, Split, dict[str, float | bool]]:
-    """The dataset, the config's control context, the split windows and the pose pairing
-    (``pose_delay_s`` None: estimated from the data). ValueError on an unusable dataset."""
-    ds = truncate(load(data), max_samples)
-    ctx = ControlContext.from_config(load_config(config))
-    estimated = pose_delay_s is None
-    delay = estimate_pose_delay(ds, ctx) if estimated else pose_delay_s
-    split = split_blocks(dataset_windows(with_pose_delay(ds, delay), ctx), len(ds))
-    return ds, ctx, split, {"seconds": delay, "estimated": estimated}
 
 
 def main(argv: list[str] | None = None) -> int:

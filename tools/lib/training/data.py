@@ -13,10 +13,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.dataset import Dataset
+from pathlib import Path
+
+from controllers.dataset import Dataset, load
 from controllers.kinematics import KINEMATIC_AXES
 from controllers.base import ControlContext
 from controllers.learned_io import HISTORY, nominal_counts, training_windows
+from daemon.config import load_config
+from tools.lib.training.latency import estimate_pose_delay, with_pose_delay
 
 SPLITS = ("train", "val", "test")
 FRACTIONS = (0.7, 0.2, 0.1)                  # paper: 14280 / 4080 / 2040 of 20400 samples
@@ -84,3 +88,16 @@ def split_blocks(windows: Windows, n_samples: int,
             raise ValueError(f"dataset too short or too gappy: no {name} window "
                              f"({n_samples} samples, {len(windows)} windows)")
     return Split(*parts, blocks=blocks)
+
+
+def prepare(data: str | Path, config: str | Path, max_samples: int | None = None,
+            pose_delay_s: float | None = None
+            ) -> tuple[Dataset, ControlContext, Split, dict[str, float | bool]]:
+    """The dataset, the config's control context, the split windows and the pose pairing
+    (``pose_delay_s`` None: estimated from the data). ValueError on an unusable dataset."""
+    ds = truncate(load(data), max_samples)
+    ctx = ControlContext.from_config(load_config(config))
+    estimated = pose_delay_s is None
+    delay = estimate_pose_delay(ds, ctx) if estimated else pose_delay_s
+    split = split_blocks(dataset_windows(with_pose_delay(ds, delay), ctx), len(ds))
+    return ds, ctx, split, {"seconds": delay, "estimated": estimated}
