@@ -164,7 +164,7 @@ def test_the_tracking_error_is_not_integrated_while_the_reference_moves_fast() -
     that lag (which turns with the motion) must not be wound into the offset; once the
     reference is slow again, what is left is integrated. Slower turns (task B's orientation
     steps peak at 28°/s) are integrated as they go."""
-    reference = Turning(40.0, stop_t=1.0)
+    reference = Turning(32.0, stop_t=1.0)
     fb = TrackerFeedback(Recording(), CTX, kind="hybrid", name="h", gain=0.5, error="tracking",
                          max_offset_deg=90.0, **FAST)
 
@@ -174,12 +174,12 @@ def test_the_tracking_error_is_not_integrated_while_the_reference_moves_fast() -
                             tracker_position=REF.position.copy(), tracker_rotation=np.eye(3),
                             tracker_age_s=0.01)
     for k in range(8):
-        fb.step(at_start(0.15 + 0.1 * k, reference))          # turning at 40°/s
+        fb.step(at_start(0.15 + 0.1 * k, reference))          # turning at 32°/s
     assert np.all(fb.dw == 0.0) and fb.held_moving == 8
     assert fb.describe()["tracker_held_moving"] == 8
     fb.step(at_start(1.3, reference))                         # held: the error is integrated
-    assert fb.dw[1] == pytest.approx(0.5 * np.radians(40.0), rel=1e-6)
+    assert fb.dw[1] == pytest.approx(0.5 * np.radians(32.0), rel=1e-6)
     slow = TrackerFeedback(Recording(), CTX, kind="hybrid", name="h", gain=0.5,
                            error="tracking", **FAST)
-    slow.step(at_start(1.0, Turning(25.0, stop_t=5.0)))
-    assert slow.dw[1] > 0.0 and slow.held_moving == 0         # 25°/s: slow enough to follow
+    slow.step(at_start(1.0, Turning(28.0, stop_t=5.0)))
+    assert slow.dw[1] > 0.0 and slow.held_moving == 0         # task B's peak: integrated

@@ -423,20 +423,32 @@ def test_guard_refuses_far_past_the_bending_limit_but_a_segment_there_may_hold(
     assert out[0] == 150000.0 and holding.limited_steps == 0
 
 
+class _Runner:
+    """What daemon.controllers.load_learned needs of the runner: its config and ``add``."""
+
+    def __init__(self, **controllers_config: Any) -> None:
+        from daemon.config import load_config
+        cfg = load_config(Path(__file__).resolve().parents[2] / "config" / "sim.toml")
+        self.cfg = dataclasses.replace(cfg.controllers, **controllers_config)
+        self.controllers: dict[str, Any] = {}
+
+    def add(self, c: Any) -> None:
+        self.controllers[c.name] = c
+
+
+def test_a_loaded_models_hybrid_gates_its_feedback_as_configured(tmp_path: Path) -> None:
+    from daemon.controllers import load_learned
+    runner = _Runner(feedback_max_ref_speed_mm_s=3.0, feedback_max_ref_rate_deg_s=10.0)
+    _, name = load_learned(runner, CTX, save(tmp_path, build.hold_model(build.metadata(CTX))))
+    hybrid = runner.controllers[name]
+    assert hybrid.max_ref_speed_mm_s == 3.0
+    assert hybrid.max_ref_rate_rad_s == pytest.approx(np.radians(10.0))
+
+
 def test_a_loaded_models_hybrid_holds_its_offset_while_the_model_is_at_the_bending_limit(
         tmp_path: Path) -> None:
-    from daemon.config import load_config
     from daemon.controllers import load_learned
-
-    class Runner:                                  # what load_learned needs of the runner
-        cfg = load_config(Path(__file__).resolve().parents[2] / "config" / "sim.toml").controllers
-
-        def __init__(self) -> None:
-            self.controllers: dict[str, Any] = {}
-
-        def add(self, c: Any) -> None:
-            self.controllers[c.name] = c
-    runner = Runner()
+    runner = _Runner()
     path = save(tmp_path, build.hold_model(build.metadata(CTX), offset=[10000.0, 0, 0, 0, 0, 0]))
     _, name = load_learned(runner, CTX, path)      # 140000 -> 150000: 95°, scaled back
     hybrid = runner.controllers[name]
