@@ -1,8 +1,10 @@
-"""A tool's private ``desectd --sim`` (tools/lib/daemonproc.py) dies with the tool."""
+"""A tool's private ``desectd --sim`` (tools/lib/daemonproc.py) dies with the tool, and its
+log outlives it when the tool asks (it recovered from a fault)."""
 
 from __future__ import annotations
 
 import os
+import re
 import select
 import signal
 import subprocess
@@ -38,3 +40,19 @@ def test_a_killed_tool_takes_its_simulated_daemon_with_it() -> None:
         assert exited, "the tool's daemon outlived the tool"
     finally:
         os.close(daemon)
+
+
+def test_the_daemon_log_is_kept_when_the_tool_asks() -> None:
+    tool = ("from tools.lib.daemonproc import daemon_client\n"
+            "with daemon_client(None, True, keep_log_if=lambda: True) as client:\n"
+            "    print(client.call('status')['pid'], flush=True)\n")
+    done = subprocess.run([sys.executable, "-c", tool], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    kept = re.search(r"the tool's daemon log: (\S+)", done.stderr)
+    assert kept, done.stderr[-2000:]
+    try:
+        with open(kept.group(1)) as f:
+            assert "api server listening" in f.read()       # the daemon's own lines
+    finally:
+        os.remove(kept.group(1))

@@ -30,9 +30,13 @@ def _terminate_with(parent_pid: int) -> Callable[[], None]:
 
 
 @contextlib.contextmanager
-def daemon_client(socket_path: str | None, sim: bool, timeout: float = 60.0
-                  ) -> Iterator[ApiClient]:
-    """Yield a client of a daemon: a fresh ``desectd --sim`` when ``sim``, else ``socket_path``."""
+def daemon_client(socket_path: str | None, sim: bool, timeout: float = 60.0,
+                  keep_log_if: Callable[[], bool] | None = None) -> Iterator[ApiClient]:
+    """Yield a client of a daemon: a fresh ``desectd --sim`` when ``sim``, else ``socket_path``.
+
+    The private daemon's log is kept (its path printed) when the tool fails, and also after
+    a success when ``keep_log_if()`` says so: a tool that recovered from a fault (an
+    evaluation's retried run) still owes the log that says why it happened."""
     if not sim:
         with ApiClient(socket_path) as client:
             yield client
@@ -60,7 +64,8 @@ def daemon_client(socket_path: str | None, sim: bool, timeout: float = 60.0
                 except subprocess.TimeoutExpired:
                     proc.kill()
             log.close()
-            if not done:                # the why is in the log: keep it, with the daemon's end
+            # the why is in the log: keep it, with the daemon's end
+            if not done or (keep_log_if is not None and keep_log_if()):
                 _keep_log(log.name)
 
 
