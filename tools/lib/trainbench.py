@@ -17,12 +17,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tools.lib.training.data import prepare
+from tools.lib.training.data import DEFAULT_CONFIG, prepare
 from tools.lib.training.loop import TrainConfig, train_model
 from tools.lib.toolenv import ROOT
 
 DEFAULT_DATA = ROOT / "datasets" / "twin-10hz-20k-bounded.npz"   # the shipped models' data
-DEFAULT_CONFIG = ROOT / "config" / "sim.toml"
 
 
 def run_train_bench(data: Path = DEFAULT_DATA, epochs: int = 5, kind: str = "gru",

@@ -16,27 +16,20 @@ import torch
 from controllers.base import ControlContext
 from controllers.dataset import Dataset
 from controllers.learned_io import KINDS
+from tools.lib.argtypes import positive_int
 from tools.lib.training.ablation import markdown_table, run_ablation, write_ablation
 from tools.lib.training.card import write_model_card
-from tools.lib.training.data import Split, prepare
+from tools.lib.training.data import DEFAULT_CONFIG, Split, prepare
 from tools.lib.training.export import build_metadata, export_onnx, probe_batch
 from tools.lib.training.latency import MAX_DELAY_S
 from tools.lib.training.loop import TrainConfig, member_seeds, train_ensemble
 from tools.lib.training.plotting import loss_curve
-from tools.lib.toolenv import ROOT
 
 PROG = "tools/train"
 USAGE_ERROR = 2
 #: Batch-64 steps of a 128-wide GRU are too small to split: on 2 cores a second thread gained
 #: nothing idle and made epochs ~4x slower when another process used the other core.
 DEFAULT_THREADS = 1
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def _float_at_least(low: float, strict: bool) -> Callable[[str], float]:
@@ -74,14 +67,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", type=_name,
                    help="file stem (default <kind>-<layers>x<hidden>; with --kind all, "
                         "<name>-<kind>)")
-    p.add_argument("--hidden", type=_positive_int, default=128)
-    p.add_argument("--layers", type=_positive_int, default=4)
-    p.add_argument("--epochs", type=_positive_int, default=1500, help="upper bound")
-    p.add_argument("--patience", type=_positive_int, default=10,
+    p.add_argument("--hidden", type=positive_int, default=128)
+    p.add_argument("--layers", type=positive_int, default=4)
+    p.add_argument("--epochs", type=positive_int, default=1500, help="upper bound")
+    p.add_argument("--patience", type=positive_int, default=10,
                    help="epochs without a lower validation MAE before stopping")
-    p.add_argument("--batch", type=_positive_int, default=64)
+    p.add_argument("--batch", type=positive_int, default=64)
     p.add_argument("--lr", type=_float_at_least(0.0, strict=True), default=1e-3)
-    p.add_argument("--config", default=str(ROOT / "config" / "sim.toml"),
+    p.add_argument("--config", default=str(DEFAULT_CONFIG),
                    help="daemon config whose nominal kinematics and limits the model is for "
                         "(default config/sim.toml)")
     p.add_argument("--history-noise", type=_float_at_least(0.0, strict=False), default=1.0,
@@ -94,12 +87,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weight-decay", type=_float_at_least(0.0, strict=False), default=1e-5,
                    help="Adam L2 penalty")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ensemble", type=_positive_int, default=1, metavar="N",
+    p.add_argument("--ensemble", type=positive_int, default=1, metavar="N",
                    help="train N models with seeds --seed, --seed + 1, ... and export their "
                         "mean as one model (default 1: a single model; docs/controllers.md)")
-    p.add_argument("--threads", type=_positive_int, default=DEFAULT_THREADS,
+    p.add_argument("--threads", type=positive_int, default=DEFAULT_THREADS,
                    help=f"torch CPU threads (default {DEFAULT_THREADS}; see below)")
-    p.add_argument("--max-samples", type=_positive_int,
+    p.add_argument("--max-samples", type=positive_int,
                    help="use only the first N samples (quick runs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--ablation", action="store_true",
@@ -107,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "x layers 3/4/5")
     p.add_argument("--ablation-json", help="ablation results (default <out>/ablation.json; "
                                            "the Markdown table goes beside it as .md)")
-    p.add_argument("--ablation-epochs", type=_positive_int,
+    p.add_argument("--ablation-epochs", type=positive_int,
                    help="epoch cap for each ablation run (default --epochs)")
     return p
 

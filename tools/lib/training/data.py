@@ -21,9 +21,12 @@ from controllers.base import ControlContext
 from controllers.learned_io import HISTORY, nominal_counts, training_windows
 from daemon.config import load_config
 from tools.lib.training.latency import estimate_pose_delay, with_pose_delay
+from tools.lib.toolenv import ROOT
 
 SPLITS = ("train", "val", "test")
 FRACTIONS = (0.7, 0.2, 0.1)                  # paper: 14280 / 4080 / 2040 of 20400 samples
+#: The daemon config whose nominal kinematics and limits a model is trained for.
+DEFAULT_CONFIG = ROOT / "config" / "sim.toml"
 #: Units of counts_per_unit per axis (config/sim.toml: rotation in degrees, the rest in mm).
 AXIS_UNITS = tuple("deg" if axis == "rotation" else "mm" for axis in KINEMATIC_AXES)
 
