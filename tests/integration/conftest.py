@@ -71,6 +71,17 @@ class Rig:
                 return predicate()
         return predicate()
 
+    def jog_done(self, axis: str, node: int) -> float:
+        """Wait for the daemon to call ``axis`` stopped and for node ``node``'s motor to
+        settle; its position then. The daemon judges on the drive's integer reading (within
+        a count of the goal), so a stalled simulator tick can leave the motor a little past
+        the goal, still coming back, when the daemon says it stopped."""
+        assert self.robot is not None
+        motor = self.sim.drives[node].motor
+        assert self.wait_for(lambda: not self.robot.axis_moving(axis), cycles=1000)
+        assert self.wait_for(lambda: motor.at_rest, cycles=50)
+        return motor.position
+
     def state(self) -> RobotState:
         assert self.robot is not None
         return self.robot.state

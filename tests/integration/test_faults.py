@@ -65,12 +65,9 @@ def test_five_percent_frame_loss_keeps_running(rig) -> None:
     rig.enable()
     rig.sim.inject("frame_loss", {"probability": 0.05})
     rig.robot.jog("dist_45", 20000)
-    assert rig.wait_for(lambda: not rig.robot.axis_moving("dist_45"), cycles=1000)
+    assert rig.jog_done("dist_45", 3) == pytest.approx(20000, abs=1)   # late frames catch up
     assert rig.state() is RobotState.ENABLED, rig.robot.snapshot()["faults"]
     assert rig.sim.info()["frames_dropped"] > 0
-    motor = rig.sim.drives[3].motor                       # a late frame: it catches up, within
-    rig.wait_for(lambda: abs(motor.position - 20000) <= 1 and motor.at_rest, cycles=50)  # amax
-    assert motor.position == pytest.approx(20000, abs=1)
 
 
 def test_total_frame_loss_faults_and_starves_the_watchdog(rig) -> None:
