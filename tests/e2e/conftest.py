@@ -118,3 +118,15 @@ def log_events(log: Path) -> list[dict]:
         except ValueError:
             continue
     return events
+
+
+def take_kept_log(stderr: str) -> str:
+    """The text of the daemon log a tool kept (its path is on the tool's stderr), removed
+    from /tmp: a test that makes a tool keep one must not leave it behind."""
+    kept = re.search(r"the tool's daemon log: (\S+)", stderr)
+    assert kept, stderr[-2000:]
+    try:
+        with open(kept.group(1)) as f:
+            return f.read()
+    finally:
+        os.remove(kept.group(1))

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.e2e.conftest import take_kept_log
 from tools.lib.evaluation import paper
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -57,6 +58,7 @@ def test_an_unknown_controller_is_refused_clearly(tmp_path: Path) -> None:
     done = _evaluate("--sim", "--quick", "--controllers", "jacobian,nosuch", "--tasks",
                      "rectangle", "--runs", "1", timeout=120)
     assert done.returncode == 1 and "nosuch" in done.stderr and "not loaded" in done.stderr
+    assert "api server listening" in take_kept_log(done.stderr)   # a failed tool keeps it
 
 
 @pytest.mark.timeout(320)

@@ -4,13 +4,13 @@ log outlives it when the tool asks (it recovered from a fault)."""
 from __future__ import annotations
 
 import os
-import re
 import select
+import shutil
 import signal
 import subprocess
 import sys
 
-from tests.e2e.conftest import ROOT
+from tests.e2e.conftest import ROOT, take_kept_log
 
 TOOL = """
 import sys
@@ -25,7 +25,11 @@ def test_a_killed_tool_takes_its_simulated_daemon_with_it() -> None:
     tool = subprocess.Popen([sys.executable, "-c", TOOL], cwd=ROOT, stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True)
     try:
-        daemon = os.pidfd_open(int(tool.stdout.readline()))   # the daemon is up, answering
+        pid = int(tool.stdout.readline())                 # the daemon is up, answering
+        daemon = os.pidfd_open(pid)
+        # The tool's temporary folder (the daemon's log is its stdout): SIGKILL leaves it.
+        folder = os.path.dirname(os.readlink(f"/proc/{pid}/fd/1"))
+        assert os.path.basename(folder).startswith("desect-tool-"), folder
     except BaseException:
         tool.kill()
         raise
@@ -40,6 +44,7 @@ def test_a_killed_tool_takes_its_simulated_daemon_with_it() -> None:
         assert exited, "the tool's daemon outlived the tool"
     finally:
         os.close(daemon)
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def test_the_daemon_log_is_kept_when_the_tool_asks() -> None:
@@ -49,10 +54,4 @@ def test_the_daemon_log_is_kept_when_the_tool_asks() -> None:
     done = subprocess.run([sys.executable, "-c", tool], cwd=ROOT, capture_output=True,
                           text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
-    kept = re.search(r"the tool's daemon log: (\S+)", done.stderr)
-    assert kept, done.stderr[-2000:]
-    try:
-        with open(kept.group(1)) as f:
-            assert "api server listening" in f.read()       # the daemon's own lines
-    finally:
-        os.remove(kept.group(1))
+    assert "api server listening" in take_kept_log(done.stderr)   # the daemon's own lines
