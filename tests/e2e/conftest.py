@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -129,4 +130,5 @@ def take_kept_log(stderr: str) -> str:
         with open(kept.group(1)) as f:
             return f.read()
     finally:
-        os.remove(kept.group(1))
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(kept.group(1))

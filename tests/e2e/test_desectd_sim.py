@@ -61,7 +61,9 @@ def test_desectctl_reset_enable_jog_disable(daemon_sim) -> None:
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["to_counts"] == 22528
     status = json.loads(ctl(sock, "status").stdout)
-    assert status["axes"][0]["position_counts"] == pytest.approx(22528, abs=1)
+    # A reading just after "stopped" may be a count or two past, settling (tests/integration
+    # conftest.py SETTLING_COUNTS).
+    assert status["axes"][0]["position_counts"] == pytest.approx(22528, abs=3)
     # 1 mm on the 0° proximal slider bends the twin: its true tip moves along task X.
     moved = status["sim"]["true_tip_pose"]["position"]
     assert moved[0] - home["position"][0] > 1.0

@@ -65,7 +65,9 @@ def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
 
 def test_daemon_exits_with_an_error_when_the_bus_goes_away(workdir) -> None:
     """The simulator (and its hub) dies: the daemon latches a bus error and exits 1."""
-    sim = subprocess.Popen([sys.executable, "-m", "hal.sim"], cwd=ROOT, stdout=subprocess.PIPE,
+    # Its socket and tracker link in workdir: killed, it leaves nothing in /tmp.
+    sim = subprocess.Popen([sys.executable, "-m", "hal.sim", "--control-socket",
+                            f"{workdir}/sim.sock"], cwd=ROOT, stdout=subprocess.PIPE,
                            stderr=subprocess.DEVNULL, text=True)
     daemon = None
     try:

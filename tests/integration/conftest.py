@@ -19,6 +19,9 @@ from hal.axes import DriveAxis, bring_up
 from hal.sim.simulator import BusTransport, Simulator
 
 _channels = itertools.count()
+#: How far past its goal a motor may still be when the daemon calls a jog done: a stalled
+#: simulator tick overshoots by a count or two (1.3 seen); stopping early would be far more.
+SETTLING_COUNTS = 100
 
 
 def rig_config(**bus_overrides: object) -> Config:
@@ -71,16 +74,18 @@ class Rig:
                 return predicate()
         return predicate()
 
-    def jog_done(self, axis: str, node: int) -> float:
-        """Wait for the daemon to call ``axis`` stopped and for node ``node``'s motor to
-        settle; its position then. The daemon judges on the drive's integer reading (within
-        a count of the goal), so a stalled simulator tick can leave the motor a little past
-        the goal, still coming back, when the daemon says it stopped."""
+    def jog_done(self, axis: str, goal: float) -> float:
+        """Wait for the daemon to call ``axis`` stopped and for its simulated motor to settle;
+        where it settled. The daemon judges on the drive's integer reading (within a count
+        of the goal), so a stalled simulator tick can leave the motor a little past the goal,
+        still coming back, when the daemon says it stopped: near it, not yet on it."""
         assert self.robot is not None
-        motor = self.sim.drives[node].motor
+        motor = self.sim.drives[self.config.axis(axis).node_id].motor
         assert self.wait_for(lambda: not self.robot.axis_moving(axis), cycles=1000)
+        assert abs(motor.position - goal) < SETTLING_COUNTS, (motor.position, goal)
         assert self.wait_for(lambda: motor.at_rest, cycles=50)
-        return motor.position
+        with self.sim.lock:
+            return motor.position
 
     def state(self) -> RobotState:
         assert self.robot is not None

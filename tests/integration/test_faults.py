@@ -65,7 +65,7 @@ def test_five_percent_frame_loss_keeps_running(rig) -> None:
     rig.enable()
     rig.sim.inject("frame_loss", {"probability": 0.05})
     rig.robot.jog("dist_45", 20000)
-    assert rig.jog_done("dist_45", 3) == pytest.approx(20000, abs=1)   # late frames catch up
+    assert rig.jog_done("dist_45", 20000) == pytest.approx(20000, abs=1)   # late frames catch up
     assert rig.state() is RobotState.ENABLED, rig.robot.snapshot()["faults"]
     assert rig.sim.info()["frames_dropped"] > 0
 

@@ -29,7 +29,7 @@ def test_enable_jog_disable(rig) -> None:
     start = rig.sim.drives[1].motor.position
     result = rig.robot.jog("prox_0", 11264)
     assert result["to_counts"] == int(start) + 11264
-    assert rig.jog_done("prox_0", 1) == pytest.approx(start + 11264, abs=1)
+    assert rig.jog_done("prox_0", start + 11264) == pytest.approx(start + 11264, abs=1)
     assert rig.sim.drives[2].motor.position == pytest.approx(0, abs=1)    # others held still
     rig.robot.disable()
     assert rig.wait_for(lambda: _states(rig) == {"SWITCH ON DISABLED"})

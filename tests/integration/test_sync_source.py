@@ -24,7 +24,7 @@ def test_external_sync_clocks_the_cycle(make_rig) -> None:
         assert rig.robot.produces_sync is False
         rig.enable()
         rig.robot.jog("prox_0", 20000)
-        assert rig.jog_done("prox_0", 1) == pytest.approx(20000, abs=1)
+        assert rig.jog_done("prox_0", 20000) == pytest.approx(20000, abs=1)
         # Every cycle ran on a SYNC it saw, and the drives answered each.
         assert clock.syncs >= rig.cycle.cycles - 2
         task.stop()                                       # the SYNC master goes away
