@@ -10,10 +10,9 @@ straddles the boundary) is dropped, so no split shares a sample with another.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
-
-from pathlib import Path
 
 from controllers.dataset import Dataset, load
 from controllers.kinematics import KINEMATIC_AXES
