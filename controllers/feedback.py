@@ -76,8 +76,8 @@ class TrackerFeedback:
     def __init__(self, inner: Controller, ctx: ControlContext, *, kind: str, name: str,
                  gain: float = 0.3,
                  max_offset_mm: float = 5.0, max_offset_deg: float = 10.0,
-                 max_age_s: float = 0.1, max_rate_mm_s: float = 2.0,
-                 max_rate_deg_s: float = 4.0, error: str = "model",
+                 max_age_s: float = 0.1, max_rate_mm_s: float = 4.0,
+                 max_rate_deg_s: float = 8.0, error: str = "model",
                  max_ref_speed_mm_s: float = 8.0, max_ref_rate_deg_s: float = 30.0,
                  saturated: Callable[[], bool] | None = None) -> None:
         if not 0.0 < gain < 1.0:

@@ -176,6 +176,10 @@ class ControllersConfig:
                                  "integrated per sample (jacobian_cl, hybrid)")
     feedback_max_offset_mm: float = _spec(5.0, lo=0.0, hi=50.0)
     feedback_max_offset_deg: float = _spec(10.0, lo=0.0, hi=90.0)
+    feedback_max_rate_mm_s: float = _spec(4.0, lo=0.1, hi=50.0, doc="the offset moves at most "
+                                          "this fast (controllers/feedback.py)")
+    feedback_max_rate_deg_s: float = _spec(8.0, lo=0.1, hi=90.0, doc="... and turns at most "
+                                           "this fast")
     feedback_max_ref_speed_mm_s: float = _spec(8.0, lo=0.0, hi=100.0, doc="the hybrids "
                                                "integrate only while the reference is slower")
     feedback_max_ref_rate_deg_s: float = _spec(30.0, lo=0.0, hi=360.0, doc="... and turns "

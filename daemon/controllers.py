@@ -17,7 +17,7 @@ from controllers.base import ControlContext, Controller
 from controllers.feedback import TrackerFeedback
 from controllers.jacobian import JacobianController
 from controllers.mpc import MpcController
-from controllers.onnx_policy import LearnedController, load_model
+from controllers.onnx_policy import LearnedController, OnnxModel, load_model
 from daemon.config import ControllersConfig
 from daemon.control import ControllerRunner
 
@@ -32,6 +32,8 @@ def _with_feedback(inner: Controller, ctx: ControlContext, kind: str, name: str,
     return TrackerFeedback(inner, ctx, kind=kind, name=name, gain=cfg.feedback_gain,
                            max_offset_mm=cfg.feedback_max_offset_mm,
                            max_offset_deg=cfg.feedback_max_offset_deg,
+                           max_rate_mm_s=cfg.feedback_max_rate_mm_s,
+                           max_rate_deg_s=cfg.feedback_max_rate_deg_s,
                            error="model" if kind == "jacobian_cl" else "tracking",
                            max_ref_speed_mm_s=cfg.feedback_max_ref_speed_mm_s,
                            max_ref_rate_deg_s=cfg.feedback_max_ref_rate_deg_s,
@@ -48,6 +50,15 @@ def builtin_controllers(ctx: ControlContext, cfg: ControllersConfig) -> list[Con
     ]
 
 
+def learned_hybrid(model: OnnxModel, ctx: ControlContext, cfg: ControllersConfig,
+                   name: str) -> TrackerFeedback:
+    """``NAME_hybrid``: a feed-forward of its own (its window and blend apart from ``NAME``'s)
+    corrected by tracker feedback; held from growing while the model is at a limit."""
+    feedforward = LearnedController(model, ctx, name=name, lead_max_s=cfg.learned_lead_max_s)
+    return _with_feedback(feedforward, ctx, "hybrid", f"{name}_hybrid", cfg,
+                          saturated=lambda: feedforward.last_step_limited)
+
+
 def load_learned(runner: ControllerRunner, ctx: ControlContext, path: Path,
                  name: str | None = None) -> tuple[str, str]:
     """Validate ``path`` and add its controller and hybrid; nothing is added on error."""
@@ -56,11 +67,8 @@ def load_learned(runner: ControllerRunner, ctx: ControlContext, path: Path,
     for taken in (name, f"{name}_hybrid"):
         if taken in runner.controllers:
             raise ValueError(f"a controller named {taken!r} is already loaded")
-    lead = runner.cfg.learned_lead_max_s
-    learned = LearnedController(model, ctx, name=name, lead_max_s=lead)
-    feedforward = LearnedController(model, ctx, name=name, lead_max_s=lead)
-    hybrid = _with_feedback(feedforward, ctx, "hybrid", f"{name}_hybrid", runner.cfg,
-                            saturated=lambda: feedforward.last_step_limited)
+    learned = LearnedController(model, ctx, name=name, lead_max_s=runner.cfg.learned_lead_max_s)
+    hybrid = learned_hybrid(model, ctx, runner.cfg, name)
     runner.add(learned)
     runner.add(hybrid)
     log.info("controller.loaded", name=name, kind=model.kind, path=str(path), sha256=model.sha256)

@@ -7,9 +7,11 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
-from tools.lib.plantbench import run_plant_bench
+from daemon.config import load_config
+from tools.lib.plantbench import BenchTracker, run_plant_bench
 from tools.lib.toolenv import ROOT
 
 GRU = ROOT / "models_onnx" / "gru.onnx"
@@ -42,10 +44,49 @@ def test_drives_that_lag_are_measured_and_read_ahead_of() -> None:
     assert truth != prompt[key] and abs(truth - prompt[key]) < 0.3, prompt
 
 
+def test_the_hybrid_closes_the_loop_on_the_benchs_tracker() -> None:
+    """--hybrid: GRU_hybrid, fed back by the bench's simulated tracker, tracks the quick
+    Lissajous well where the GRU alone has not been run in; the numbers repeat; frames that
+    arrive 0.3 s late (unreported in their age, as in the daemon) take the gain away."""
+    def bench(latency_s: float) -> dict:
+        return run_plant_bench([GRU], ["lissajous"], run_in_s=0.0, quick=True, hybrid=True,
+                               tracker_latency_s=latency_s)
+    prompt, late = bench(0.03), bench(0.3)
+    key, alone = "plant_gru_hybrid_lissajous_rmse_pos_mm", "plant_gru_lissajous_rmse_pos_mm"
+    assert prompt == bench(0.03)                               # deterministic
+    assert prompt[key] < 0.6 * prompt[alone], prompt
+    assert late[key] > prompt[key] + 0.5 and late[alone] == prompt[alone], (prompt, late)
+    assert prompt["plant_tracker_latency_s"] == 0.03
+
+
+def test_the_benchs_tracker_reports_frames_at_its_rate_and_latency() -> None:
+    """Frames are taken once per tracker period (a stall gives no burst), each through the
+    measurement model, seen only ``latency_s`` after it was taken, its age from then."""
+    config = load_config(ROOT / "config" / "sim.toml")
+    tracker = BenchTracker(config, latency_s=0.03)
+    period = 1.0 / config.tracker.rate_hz
+    p, q = np.array([1.0, 10.0, 2.0]), np.array([1.0, 0.0, 0.0, 0.0])
+    tracker.sample(0.0, p, q)
+    assert tracker.latest(-0.001) is None and tracker.latest(0.029) is None
+    position, rotation, age = tracker.latest(0.04)
+    assert age == pytest.approx(0.01)
+    assert 0.0 < np.linalg.norm(position - p) < 3.0           # distorted, not the pose
+    received = set()
+    for t in np.arange(0.005, 1.0, 0.005):
+        tracker.sample(float(t), p, q)
+        seen = tracker.latest(t + 0.03)
+        received.add(round(t + 0.03 - seen[2], 6))
+    assert abs(len(received) - 1.0 / period) <= 1
+    tracker.sample(5.0, p, q)                                  # after a stall: one frame
+    tracker.sample(5.001, p, q)
+    assert tracker.latest(5.04)[2] == pytest.approx(0.01)
+
+
 @pytest.mark.parametrize("args, message", [
     (["--tasks", "nosuch"], "nosuch"),
     (["--models", str(ROOT / "README.md")], "README.md"),
     (["--drive-lag-ms", "-5"], "--drive-lag-ms"),
+    (["--hybrid", "--tracker-latency-ms", "-1"], "--tracker-latency-ms"),
 ])
 def test_a_bad_request_is_a_usage_error(args: list[str], message: str) -> None:
     done = subprocess.run([sys.executable, str(ROOT / "tools" / "bench"), "plant", "--quick",
