@@ -79,7 +79,9 @@ class BendingLimit:
 
         With ``present`` (the counts the robot is at), a segment already bent past the limit
         (enabled there, e.g. after a zero or an overshoot) may hold and come back, never bend
-        further: else it could never be moved again."""
+        further: else it could never be moved again. Scaled back to exactly where it is, so
+        that a controller pressing on, clipped against its last output each step, stays put
+        (an allowance above ``present`` would let it creep past the limit step by step)."""
         q = self._to_joints @ np.asarray(counts6, dtype=float)
         wanted = (math.hypot(q[0], q[1]), math.hypot(q[2], q[3]))
         if max(wanted) <= self.max_rad + ROUNDING_RAD:   # the common case: nothing to do
@@ -87,7 +89,7 @@ class BendingLimit:
         there = self.bends(present) if present is not None else (0.0, 0.0)
         violation = None
         for seg, (i, j) in enumerate(((0, 1), (2, 3)), start=1):
-            bend, limit = wanted[seg - 1], max(self.max_rad, there[seg - 1] + 1e-9)
+            bend, limit = wanted[seg - 1], max(self.max_rad, there[seg - 1])
             if bend > limit + ROUNDING_RAD:
                 q[i] *= limit / bend
                 q[j] *= limit / bend

@@ -62,6 +62,23 @@ def test_a_segment_already_past_the_limit_may_hold_and_come_back_but_not_bend_fu
     assert limit.clip(counts(95.0))[1] is not None              # without the present: the limit
 
 
+def test_a_segment_held_at_the_limit_does_not_creep_past_it_when_asked_again_and_again() -> None:
+    """A controller pressing past the limit, each step clipped against the last: the output
+    stays where it started (it grew by 2e-9 rad per step before, so that a start on the limit
+    crept past the cycle's own rounding tolerance within three steps)."""
+    geom = RobotGeometry()
+    limit = BendingLimit(geom, CPU, max_bend_deg=90.0)
+
+    def counts(rad1: float) -> list[float]:
+        return list(joints_to_counts([rad1, 0.0, 0.3, 0.0, 0.0, 5.0], geom, CPU))
+
+    start = counts(limit.max_rad + 5e-10)         # on the limit, within its rounding
+    present = start
+    for _ in range(1000):
+        present, _ = limit.clip(counts(math.radians(95.0)), present)
+    assert limit.bends(present)[0] <= limit.bends(start)[0] + 1e-12
+
+
 def test_a_pose_projected_onto_the_limit_is_on_it_not_past_it() -> None:
     """Inverse kinematics projects a bending past the limit radially onto it; read back from
     counts, a third of such poses came out a few ulps past, and a Jacobian controller
