@@ -24,7 +24,9 @@ time, so that pose is what was being commanded then). Safety of the loop:
   target only that far, and the daemon's redundancy check catches the disagreement;
 * the filter gain is a fraction per sample (< 1), and the offset moves at most
   ``max_rate_mm_s`` / ``max_rate_deg_s``: a correction never asks the feed-forward for a step
-  its velocity limits cannot follow;
+  its velocity limits cannot follow (4 mm/s and 8°/s: task B's holds, where each pose's
+  model error is new, are followed in a fraction of their second; measured with
+  ``tools/bench plant --hybrid``, docs/controllers.md);
 * while the feed-forward reports its last command held at a limit (``saturated``, e.g. a
   learned model scaled back to the bending limit), the offset may shrink but not grow: the
   error it cannot remove is not wound up, to be unwound slowly once the pose is reachable;
