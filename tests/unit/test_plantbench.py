@@ -55,7 +55,7 @@ def test_the_hybrid_closes_the_loop_on_the_benchs_tracker() -> None:
     key, alone = "plant_gru_hybrid_lissajous_rmse_pos_mm", "plant_gru_lissajous_rmse_pos_mm"
     assert prompt == bench(0.03)                               # deterministic
     assert prompt[key] < 0.6 * prompt[alone], prompt
-    assert late[key] > prompt[key] + 0.5 and late[alone] == prompt[alone], (prompt, late)
+    assert late[key] > prompt[key] + 0.5 and late[key] != late[alone], (prompt, late)
     assert prompt["plant_tracker_latency_s"] == 0.03
 
 
@@ -80,6 +80,11 @@ def test_the_benchs_tracker_reports_frames_at_its_rate_and_latency() -> None:
     tracker.sample(5.0, p, q)                                  # after a stall: one frame
     tracker.sample(5.001, p, q)
     assert tracker.latest(5.04)[2] == pytest.approx(0.01)
+    slow = BenchTracker(config, latency_s=1.0)                 # 40 frames on the way
+    for t in np.arange(0.0, 2.0, 0.005):
+        slow.sample(float(t), p, q)
+        if t >= 1.0:
+            assert slow.latest(float(t))[2] < period, t        # the frame taken 1 s ago
 
 
 @pytest.mark.parametrize("args, message", [

@@ -64,8 +64,8 @@ def test_a_segment_already_past_the_limit_may_hold_and_come_back_but_not_bend_fu
 
 def test_a_segment_held_at_the_limit_does_not_creep_past_it_when_asked_again_and_again() -> None:
     """A controller pressing past the limit, each step clipped against the last: the output
-    stays where it started (it grew by 2e-9 rad per step before, so that a start on the limit
-    crept past the cycle's own rounding tolerance within three steps)."""
+    stays where it started (it grew by 1e-9 rad per step before, so that a start on the limit
+    crept past the cycle's own rounding tolerance within a step or two)."""
     geom = RobotGeometry()
     limit = BendingLimit(geom, CPU, max_bend_deg=90.0)
 

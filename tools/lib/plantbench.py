@@ -33,6 +33,7 @@ Deterministic: the same model gives the same numbers.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import replace
 from pathlib import Path
@@ -76,7 +77,8 @@ class BenchTracker:
         self.registration = Registration.from_toml(config.resolve(config.tracker.registration))
         self.model = MeasurementModel(config.sim.seed)
         self._due = 0.0
-        self._frames: deque[tuple[float, np.ndarray, np.ndarray]] = deque(maxlen=16)
+        in_flight = math.ceil(latency_s / self.period_s)       # taken, not yet received
+        self._frames: deque[tuple[float, np.ndarray, np.ndarray]] = deque(maxlen=in_flight + 2)
 
     def sample(self, t: float, position: np.ndarray, quaternion: np.ndarray) -> None:
         if t < self._due:
