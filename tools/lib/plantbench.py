@@ -83,8 +83,9 @@ class BenchTracker:
     def sample(self, t: float, position: np.ndarray, quaternion: np.ndarray) -> None:
         if t < self._due:
             return
-        self._due = self._due + self.period_s if self._due + self.period_s > t \
-            else t + self.period_s                  # behind by a frame or more: no burst
+        self._due += self.period_s
+        if self._due <= t:                          # behind by a frame or more: no burst
+            self._due = t + self.period_s
         m = self.model.measure(*self.registration.to_tracker(position, quaternion))
         p, q = self.registration.to_task(np.array(m.position_mm), np.array(m.quaternion))
         self._frames.append((t + self.latency_s, np.asarray(p), quaternion_to_matrix(q)))
@@ -139,14 +140,11 @@ class Plant:
     def control_input(self, t: float, reference: Reference, history: np.ndarray,
                       period_s: float) -> ControlInput:
         """``t`` on the leg's clock; the tracker's age is a span, so it carries over."""
-        inp = ControlInput(t, reference, self.actual.copy(), history, period_s,
-                           drive_lag_s=self.estimator.lag_s)
         seen = None if self.tracker is None else self.tracker.latest(self.t)
-        if seen is None:
-            return inp
-        position, rotation, age = seen
-        return replace(inp, tracker_position=position, tracker_rotation=rotation,
-                       tracker_age_s=age)
+        position, rotation, age = (None, None, None) if seen is None else seen
+        return ControlInput(t, reference, self.actual.copy(), history, period_s,
+                            tracker_position=position, tracker_rotation=rotation,
+                            tracker_age_s=age, drive_lag_s=self.estimator.lag_s)
 
 
 def run_in(plant: Plant, ctx: ControlContext, dome: Dome, seconds: float, seed: int = 0,
