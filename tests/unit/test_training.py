@@ -39,12 +39,13 @@ from daemon.config import load_config
 from hal.sim.twin import DEFAULT_PARAMS_PATH, Twin, TwinParams
 from tools.lib.toolenv import ROOT
 from tools.lib.training import ablation, cli
-from tools.lib.training.data import SPLITS, Split, dataset_windows, split_blocks, truncate
+from tools.lib.training.data import (SPLITS, Recording, Recordings, Split, dataset_windows,
+                                     prepare, split_blocks, truncate)
 from tools.lib.training.export import build_metadata, export_onnx, probe_batch, verify
 from tools.lib.training.loop import (JITTER_FRACTION, TrainConfig, fit, history_sigma,
                                      train_ensemble,
                                      perturb_history, train_model)
-from tools.lib.training.metrics import count_mae, hold_previous_mae, nominal_mae
+from tools.lib.training.metrics import count_mae, nominal_mae
 from tools.lib.training.card import model_card
 from tools.lib.training.models import Controller, Ensemble, Normalisation
 
@@ -69,22 +70,26 @@ def smooth_trajectory(rng: np.random.Generator, n: int, counts_per_unit: np.ndar
     return np.round((wave + offset) * AMPLITUDE * counts_per_unit)
 
 
-def twin_dataset(path: Path, n: int = SAMPLES, seed: int = 0) -> str:
+def twin_dataset(path: Path, n: int = SAMPLES, seed: int = 0, motion_seed: int | None = None,
+                 rate_hz: float = RATE_HZ) -> str:
+    """A recording of the twin ``seed`` (its hash) moved along the trajectory of
+    ``motion_seed`` (default ``seed``), as tools/acquire's waypoint seed."""
+    motion_seed = seed if motion_seed is None else motion_seed
     twin = Twin(TwinParams.from_toml(DEFAULT_PARAMS_PATH), seed)
-    counts = smooth_trajectory(np.random.default_rng(seed), n, twin.counts_per_unit)
+    counts = smooth_trajectory(np.random.default_rng(motion_seed), n, twin.counts_per_unit)
     pos, quat, tpos, tquat = (np.zeros((n, 3)), np.zeros((n, 4)), np.zeros((n, 3)),
                               np.zeros((n, 4)))
     for k in range(n):
-        pos[k], quat[k] = twin.step(counts[k], 1.0 / RATE_HZ)
+        pos[k], quat[k] = twin.step(counts[k], 1.0 / rate_hz)
         tpos[k], tquat[k] = twin.last_true
     valid = np.ones(n, dtype=bool)
     valid[DROPOUT] = False
     pos[~valid], quat[~valid] = np.nan, np.nan
-    arrays = {"t_s": np.arange(n) / RATE_HZ, "commanded_counts": counts,
+    arrays = {"t_s": np.arange(n) / rate_hz, "commanded_counts": counts,
               "measured_counts": counts.copy(), "tracker_valid": valid,
               "tracker_position": pos, "tracker_quaternion": quat, "true_position": tpos,
               "true_quaternion": tquat, "in_dome": np.ones(n, dtype=bool), "usable": valid}
-    meta = {"format_version": 1, "rate_hz": RATE_HZ, "seed": seed,
+    meta = {"format_version": 1, "rate_hz": rate_hz, "seed": motion_seed,
             "twin_params_hash": twin.params_hash(), "axes": list(KINEMATIC_AXES),
             "counts_per_unit": twin.counts_per_unit.tolist(),
             "created": datetime.now(timezone.utc).isoformat(), "code_version": "test",
@@ -164,6 +169,51 @@ def test_split_rejects_a_recording_too_short_for_three_blocks(ds: Dataset) -> No
         split_blocks(dataset_windows(short, CTX), len(short))
 
 
+@pytest.fixture(scope="module")
+def second_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Another session on the same twin: other motions, fewer samples."""
+    path = tmp_path_factory.mktemp("data2") / "twin-b.npz"
+    twin_dataset(path, n=900, motion_seed=7)
+    return path
+
+
+def test_two_recordings_are_split_each_on_its_own_and_no_window_joins_them(
+        dataset_path: Path, second_path: Path, split: Split) -> None:
+    delay = 0.05
+    recordings, _, joined = prepare([dataset_path, second_path], ROOT / "config" / "sim.toml",
+                                    pose_delay_s=delay)
+    n_first = SAMPLES
+    _, _, alone = prepare([second_path], ROOT / "config" / "sim.toml", pose_delay_s=delay)
+    _, _, first = prepare([dataset_path], ROOT / "config" / "sim.toml", pose_delay_s=delay)
+    assert len(recordings) == SAMPLES + 900
+    assert joined.sizes() == {name: first.sizes()[name] + alone.sizes()[name] for name in SPLITS}
+    # six blocks: the first recording's three, then the second's shifted past it
+    assert joined.blocks[:3] == first.blocks
+    assert joined.blocks[3:] == tuple((lo + n_first, hi + n_first) for lo, hi in alone.blocks)
+    for name in SPLITS:
+        part = getattr(joined, name)
+        reads = part.first_samples()
+        assert np.all((part.targets < n_first) == (reads < n_first))    # never across the seam
+        np.testing.assert_array_equal(part.X[part.targets >= n_first], getattr(alone, name).X)
+    assert recordings.sha256 not in {rec.dataset.sha256 for rec in recordings.items}
+    assert recordings.pose_delay == {"seconds": pytest.approx(delay), "estimated": False}
+
+
+def test_recordings_that_do_not_belong_together_are_refused(
+        dataset_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    other_twin = tmp_path / "other-twin.npz"
+    twin_dataset(other_twin, n=300, seed=1)
+    other_rate = tmp_path / "other-rate.npz"
+    twin_dataset(other_rate, n=300, motion_seed=3, rate_hz=10.0)
+    out = tmp_path / "out"
+    for extra, message in ((other_twin, "differ in twin_params_hash"),
+                           (other_rate, "differ in rate_hz"),
+                           (dataset_path, "is the same recording as")):
+        assert cli.main(["--data", str(dataset_path), str(extra), "--out", str(out)]) == 2
+        assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_normalisation_maps_training_deltas_to_zero_mean_unit_std(split: Split) -> None:
     norm = Normalisation.fit(split.train.X, split.train.Y)
     d = norm.delta_target(split.train.X, split.train.Y)
@@ -225,8 +275,8 @@ def test_onnx_round_trip(kind: str, ds: Dataset, dataset_path: Path, split: Spli
     cfg = TrainConfig(epochs=2)
     model, result = train_model(kind, hidden=16, layers=2, split=split, cfg=cfg,
                                 counts_per_unit=CPU, progress=False)
-    meta = build_metadata(model, ds, dataset_path, split, cfg, [result], CTX.geometry.to_dict(),
-                          {"seconds": 0.07, "estimated": True})
+    meta = build_metadata(model, Recordings((Recording(dataset_path, ds, 0.07),), True), split,
+                          cfg, [result], CTX.geometry.to_dict())
     path = tmp_path / f"{kind}.onnx"
     export_onnx(model, path, meta, probe_batch(split))
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"{kind}.onnx"]   # no external data
@@ -268,8 +318,8 @@ def test_an_ensemble_is_the_mean_of_its_seeded_members_in_torch_and_in_onnx(
         want = (alone[0](X) + alone[1](X)) / 2
         torch.testing.assert_close(ensemble(X), want)
         assert not torch.allclose(alone[0](X), alone[1](X))     # the seeds did differ
-    meta = build_metadata(ensemble, ds, dataset_path, split, cfg, results,
-                          CTX.geometry.to_dict(), {"seconds": 0.0, "estimated": False})
+    meta = build_metadata(ensemble, Recordings((Recording(dataset_path, ds, 0.0),), False),
+                          split, cfg, results, CTX.geometry.to_dict())
     path = tmp_path / "ens.onnx"
     export_onnx(ensemble, path, meta, probe_batch(split))      # verified against torch inside
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -278,7 +328,7 @@ def test_an_ensemble_is_the_mean_of_its_seeded_members_in_torch_and_in_onnx(
         ensemble.norm.delta_std.min()))
     v = meta["validation"]
     assert [m["seed"] for m in v["members"]] == [3, 4] and meta["training"]["members"] == 2
-    card = model_card(meta, "ens.onnx", str(dataset_path), "tools/train ...")
+    card = model_card(meta, "ens.onnx", [str(dataset_path)], "tools/train ...")
     assert "mean output of 2 such networks" in card and "member seed 4: ran 2 epochs" in card
     with pytest.raises(ValueError, match="one kind and size"):
         Ensemble([alone[0], Controller("lstm", **TINY, norm=alone[0].norm)])
@@ -299,6 +349,23 @@ def test_cli_end_to_end(dataset_path: Path, tmp_path: Path,
     assert "ms later, the tracked pose's lag behind the commands (estimated from the data" in card
     assert (out / "tiny-loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "tiny.onnx" in capsys.readouterr().out
+
+
+def test_cli_trains_one_model_on_two_recordings_and_names_both(
+        dataset_path: Path, second_path: Path, tmp_path: Path) -> None:
+    out = tmp_path / "models"
+    assert cli.main(["--data", str(dataset_path), str(second_path), "--kind", "fnn",
+                     "--out", str(out), "--hidden", "16", "--layers", "1", "--epochs", "2",
+                     "--name", "both", "--no-progress"]) == 0
+    session = onnxruntime.InferenceSession(str(out / "both.onnx"),
+                                           providers=["CPUExecutionProvider"])
+    meta = check_metadata(json.loads(session.get_modelmeta().custom_metadata_map[METADATA_KEY]))
+    shas = [load(dataset_path).sha256, load(second_path).sha256]
+    assert [r["sha256"] for r in meta["recordings"]] == shas
+    assert meta["dataset_samples"] == SAMPLES + 900 and len(meta["split_blocks"]) == 6
+    card = (out / "both.md").read_text()
+    assert "2 recordings, each split on its own" in card
+    assert all(sha in card for sha in shas) and meta["dataset_sha256"] in card
 
 
 def test_cli_ensemble_writes_one_model_of_its_members(dataset_path: Path, tmp_path: Path,

@@ -29,13 +29,13 @@ def run_train_bench(data: Path = DEFAULT_DATA, epochs: int = 5, kind: str = "gru
                     max_samples: int | None = None) -> dict[str, float | int | str]:
     """Train ``epochs`` epochs (patience never reached) and time each. ValueError on an
     unusable dataset."""
-    ds, _, split, _ = prepare(data, DEFAULT_CONFIG, max_samples)
+    recordings, _, split = prepare([data], DEFAULT_CONFIG, max_samples)
     cfg = TrainConfig(epochs=epochs, patience=epochs)
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
         _, result = train_model(kind, hidden, layers, split, cfg,
-                                np.asarray(ds.meta["counts_per_unit"]), progress=False)
+                                np.asarray(recordings.meta["counts_per_unit"]), progress=False)
     finally:
         torch.set_num_threads(before)
     seconds = np.asarray(result.epoch_seconds)

@@ -15,7 +15,7 @@ def _row(cells: list[Any]) -> str:
     return "| " + " | ".join(str(c) for c in cells) + " |"
 
 
-def model_card(meta: dict[str, Any], onnx_name: str, dataset_path: str,
+def model_card(meta: dict[str, Any], onnx_name: str, dataset_paths: list[str],
                command_line: str) -> str:
     v, t, axes = meta["validation"], meta["training"], meta["axes"]
     metrics = [_row(["axis", "unit", "val MAE (counts)", "test MAE (counts)",
@@ -37,14 +37,14 @@ def model_card(meta: dict[str, Any], onnx_name: str, dataset_path: str,
         "",
         "## Data",
         "",
-        f"- dataset: `{dataset_path}`",
-        f"- sha256: `{meta['dataset_sha256']}`",
+        *_dataset_lines(meta, dataset_paths),
         f"- samples: {meta['dataset_samples']} at {1.0 / meta['sample_period_s']:g} Hz "
         f"(period {meta['sample_period_s']:g} s)",
         f"- twin params hash: `{meta['twin_params_hash'] or 'n/a'}`",
-        _pose_delay_line(meta.get("pose_delay")),
-        f"- split (contiguous sample blocks, train/val/test): {meta['split_blocks']}; "
-        f"windows {v['train_samples']} / {v['val_samples']} / {v['test_samples']}",
+        _pose_delay_line(meta.get("pose_delay"), len(dataset_paths) > 1),
+        f"- split (contiguous sample blocks, train/val/test{_per_recording(dataset_paths)}): "
+        f"{meta['split_blocks']}; windows {v['train_samples']} / {v['val_samples']} / "
+        f"{v['test_samples']}",
         "",
         "## Architecture",
         "",
@@ -83,8 +83,24 @@ def model_card(meta: dict[str, Any], onnx_name: str, dataset_path: str,
 
 
 def write_model_card(path: str | Path, meta: dict[str, Any], onnx_name: str,
-                     dataset_path: str, command_line: str) -> None:
-    Path(path).write_text(model_card(meta, onnx_name, dataset_path, command_line))
+                     dataset_paths: list[str], command_line: str) -> None:
+    Path(path).write_text(model_card(meta, onnx_name, dataset_paths, command_line))
+
+
+def _dataset_lines(meta: dict[str, Any], paths: list[str]) -> list[str]:
+    """The file and its sha256, or each recording with its own and the sha256 of them all."""
+    if len(paths) == 1:
+        return [f"- dataset: `{paths[0]}`", f"- sha256: `{meta['dataset_sha256']}`"]
+    lines = [f"- datasets ({len(paths)} recordings, each split on its own):"]
+    for path, rec in zip(paths, meta["recordings"]):
+        lines.append(f"  - `{path}`: sha256 `{rec['sha256']}`, {rec['samples']} samples, "
+                     f"pose delay {1000 * rec['pose_delay_s']:.0f} ms")
+    lines.append(f"- sha256 of the recordings' sha256s in order: `{meta['dataset_sha256']}`")
+    return lines
+
+
+def _per_recording(paths: list[str]) -> str:
+    return ", per recording in the joined sample index" if len(paths) > 1 else ""
 
 
 def _run_lines(v: dict[str, Any]) -> list[str]:
@@ -98,9 +114,10 @@ def _run_lines(v: dict[str, Any]) -> list[str]:
     return [f"- member seed {r['seed']}: {run(r)}" for r in v["members"]]
 
 
-def _pose_delay_line(delay: dict[str, Any] | None) -> str:
+def _pose_delay_line(delay: dict[str, Any] | None, several: bool) -> str:
     if not delay or not delay["seconds"]:
         return "- each command paired with the pose of its own sample (no pose delay)"
     how = "estimated from the data" if delay["estimated"] else "given (--pose-delay-s)"
-    return (f"- each command paired with the pose {1000 * delay['seconds']:.0f} ms later, the "
-            f"tracked pose's lag behind the commands ({how}; tools/lib/training/latency.py)")
+    mean = " (sample-weighted mean of the recordings')" if several else ""
+    return (f"- each command paired with the pose {1000 * delay['seconds']:.0f} ms later{mean}, "
+            f"the tracked pose's lag behind the commands ({how}; tools/lib/training/latency.py)")

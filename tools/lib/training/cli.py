@@ -14,12 +14,11 @@ import numpy as np
 import torch
 
 from controllers.base import ControlContext
-from controllers.dataset import Dataset
 from controllers.learned_io import KINDS
 from tools.lib.argtypes import positive_int
 from tools.lib.training.ablation import markdown_table, run_ablation, write_ablation
 from tools.lib.training.card import write_model_card
-from tools.lib.training.data import DEFAULT_CONFIG, Split, prepare
+from tools.lib.training.data import DEFAULT_CONFIG, Recordings, Split, prepare
 from tools.lib.training.export import build_metadata, export_onnx, probe_batch
 from tools.lib.training.latency import MAX_DELAY_S
 from tools.lib.training.loop import TrainConfig, member_seeds, train_ensemble
@@ -61,7 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Threads: one by default; batch-64 steps are too small to gain from more on a "
                "small machine, and a shared core makes extra threads wait. "
                "Exit status: 0 ok, 2 bad arguments or unreadable dataset (nothing written).")
-    p.add_argument("--data", required=True, help="dataset .npz written by tools/acquire")
+    p.add_argument("--data", required=True, nargs="+", metavar="DATA",
+                   help="dataset .npz written by tools/acquire; several recordings of the "
+                        "same robot and rate train one model, each split on its own")
     p.add_argument("--kind", default="gru", choices=[*KINDS, "all"], help="default: gru")
     p.add_argument("--out", default="models_onnx", help="output folder (default: models_onnx)")
     p.add_argument("--name", type=_name,
@@ -116,11 +117,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.ablation and args.ensemble > 1:
         return _fail("--ensemble does not apply to --ablation (its rows are single models)")
     try:
-        ds, ctx, split, args.pose_delay = prepare(args.data, args.config, args.max_samples,
-                                                  args.pose_delay_s)
+        recordings, ctx, split = prepare(args.data, args.config, args.max_samples,
+                                         args.pose_delay_s)
     except ValueError as exc:
         return _fail(str(exc))
-    delay, estimated = args.pose_delay["seconds"], args.pose_delay["estimated"]
     out = Path(args.out)
     folder = _ablation_json(args).parent if args.ablation else out
     try:
@@ -132,14 +132,17 @@ def main(argv: list[str] | None = None) -> int:
                       weight_decay=args.weight_decay, seed=args.seed,
                       history_noise=args.history_noise)
     sizes = split.sizes()
-    print(f"{args.data}: {len(ds)} samples, windows train/val/test {sizes['train']}/"
-          f"{sizes['val']}/{sizes['test']}, pose delay {1000 * delay:.0f} ms"
-          f"{' (estimated)' if estimated else ''}, torch threads {torch.get_num_threads()}")
+    estimated = " (estimated)" if recordings.delay_estimated else ""
+    for rec in recordings.items:
+        print(f"{rec.path}: {len(rec.dataset)} samples, pose delay "
+              f"{1000 * rec.pose_delay_s:.0f} ms{estimated}")
+    print(f"windows train/val/test {sizes['train']}/{sizes['val']}/{sizes['test']}, "
+          f"torch threads {torch.get_num_threads()}")
     if args.ablation:
-        return _ablation(args, ds, split, cfg, argv)
+        return _ablation(args, recordings, split, cfg, argv)
     command = shlex.join([PROG, *argv])
     for kind in KINDS if args.kind == "all" else (args.kind,):
-        _train_one(args, kind, ds, split, cfg, out, command, ctx)
+        _train_one(args, kind, recordings, split, cfg, out, command, ctx)
     return 0
 
 
@@ -149,13 +152,12 @@ def _stem(args: argparse.Namespace, kind: str) -> str:
     return f"{args.name}-{kind}" if args.kind == "all" else args.name
 
 
-def _train_one(args: argparse.Namespace, kind: str, ds: Dataset, split: Split,
+def _train_one(args: argparse.Namespace, kind: str, recordings: Recordings, split: Split,
                cfg: TrainConfig, out: Path, command: str, ctx: ControlContext) -> None:
     model, results = train_ensemble(kind, args.hidden, args.layers, split, cfg, args.ensemble,
-                                    np.asarray(ds.meta["counts_per_unit"]),
+                                    np.asarray(recordings.meta["counts_per_unit"]),
                                     progress=not args.no_progress)
-    meta = build_metadata(model, ds, args.data, split, cfg, results, ctx.geometry.to_dict(),
-                          args.pose_delay)
+    meta = build_metadata(model, recordings, split, cfg, results, ctx.geometry.to_dict())
     stem = _stem(args, kind)
     onnx_path = out / f"{stem}.onnx"
     export_onnx(model, onnx_path, meta, probe_batch(split))
@@ -178,14 +180,14 @@ def _ablation_json(args: argparse.Namespace) -> Path:
     return Path(args.ablation_json) if args.ablation_json else Path(args.out) / "ablation.json"
 
 
-def _ablation(args: argparse.Namespace, ds: Dataset, split: Split, cfg: TrainConfig,
-              argv: list[str]) -> int:
+def _ablation(args: argparse.Namespace, recordings: Recordings, split: Split,
+              cfg: TrainConfig, argv: list[str]) -> int:
     cfg = dataclasses.replace(cfg, epochs=args.ablation_epochs or cfg.epochs)
-    rows = run_ablation(split, cfg, np.asarray(ds.meta["counts_per_unit"]),
+    rows = run_ablation(split, cfg, np.asarray(recordings.meta["counts_per_unit"]),
                         progress=not args.no_progress)
     json_path = _ablation_json(args)
-    settings = {**dataclasses.asdict(cfg), "dataset": str(args.data),
-                "dataset_sha256": ds.sha256, "windows": split.sizes(),
+    settings = {**dataclasses.asdict(cfg), "dataset": ", ".join(args.data),
+                "dataset_sha256": recordings.sha256, "windows": split.sizes(),
                 "threads": torch.get_num_threads(),
                 "command": shlex.join([PROG, *argv])}
     md_path = write_ablation(rows, json_path, settings)

@@ -23,7 +23,6 @@ import onnx
 import onnxruntime
 import torch
 
-from controllers.dataset import Dataset
 from controllers.kinematics import KINEMATIC_AXES
 from controllers.learned_io import (
     FEATURE_NAMES,
@@ -36,7 +35,7 @@ from controllers.learned_io import (
     encode_metadata,
 )
 from daemon.version import code_version
-from tools.lib.training.data import AXIS_UNITS, Split
+from tools.lib.training.data import AXIS_UNITS, Recordings, Split
 from tools.lib.training.loop import TrainConfig, TrainResult, member_seeds
 from tools.lib.training.metrics import as_tensor, count_mae, hold_previous_mae, predict
 from tools.lib.training.models import Controller, Ensemble
@@ -74,25 +73,31 @@ def validation_summary(model: Controller | Ensemble, split: Split, counts_per_un
     return out
 
 
-def build_metadata(model: Controller | Ensemble, ds: Dataset, dataset_path: str | Path,
-                   split: Split, cfg: TrainConfig, results: list[TrainResult],
-                   geometry: dict[str, float], pose_delay: dict[str, Any]) -> dict[str, Any]:
+def build_metadata(model: Controller | Ensemble, recordings: Recordings, split: Split,
+                   cfg: TrainConfig, results: list[TrainResult],
+                   geometry: dict[str, float]) -> dict[str, Any]:
     """Everything learned_io requires plus what the model card and a later audit need;
-    ``results`` one per member (seeds from ``cfg.seed`` up); ``pose_delay`` = {"seconds",
-    "estimated"} (:mod:`tools.lib.training.latency`)."""
+    ``results`` one per member (seeds from ``cfg.seed`` up). ``recordings`` lists each file
+    with its sha256, samples and pose delay (:mod:`tools.lib.training.latency`)."""
     seeds = member_seeds(cfg, len(results))
-    counts_per_unit = [float(c) for c in ds.meta["counts_per_unit"]]
+    counts_per_unit = [float(c) for c in recordings.meta["counts_per_unit"]]
     meta = {
         "format_version": FORMAT_VERSION, "kind": model.kind,
         "input_name": INPUT_NAME, "output_name": OUTPUT_NAME, "history": HISTORY,
-        "sample_period_s": float(ds.sample_period_s), "input_features": list(FEATURE_NAMES),
+        "sample_period_s": float(recordings.sample_period_s),
+        "input_features": list(FEATURE_NAMES),
         "output_features": [f"{a}_counts" for a in KINEMATIC_AXES],
         "axes": list(KINEMATIC_AXES), "counts_per_unit": counts_per_unit,
         "geometry": dict(geometry),
         "units": list(AXIS_UNITS), "normalisation": model.norm.to_dict(),
-        "dataset_sha256": ds.sha256, "dataset_file": Path(dataset_path).name,
-        "dataset_samples": len(ds), "twin_params_hash": str(ds.meta.get("twin_params_hash", "")),
-        "split_blocks": [list(b) for b in split.blocks], "pose_delay": dict(pose_delay),
+        "dataset_sha256": recordings.sha256,
+        "dataset_file": ", ".join(rec.path.name for rec in recordings.items),
+        "dataset_samples": len(recordings),
+        "twin_params_hash": str(recordings.meta.get("twin_params_hash", "")),
+        "recordings": [{"file": rec.path.name, "sha256": rec.dataset.sha256,
+                        "samples": len(rec.dataset), "pose_delay_s": rec.pose_delay_s}
+                       for rec in recordings.items],
+        "split_blocks": [list(b) for b in split.blocks], "pose_delay": recordings.pose_delay,
         "code_version": code_version(), "hidden": model.hidden, "layers": model.layers,
         "training": {"epochs_max": cfg.epochs, "patience": cfg.patience, "batch": cfg.batch,
                      "lr": cfg.lr, "weight_decay": cfg.weight_decay, "seed": cfg.seed,
