@@ -91,6 +91,7 @@ def test_the_benchs_tracker_reports_frames_at_its_rate_and_latency() -> None:
     (["--tasks", "nosuch"], "nosuch"),
     (["--models", str(ROOT / "README.md")], "README.md"),
     (["--drive-lag-ms", "-5"], "--drive-lag-ms"),
+    (["--lead-max-ms", "250"], "learned_lead_max_s 0.25 is outside the config's [0.0, 0.2]"),
     (["--hybrid", "--tracker-latency-ms", "-1"], "--tracker-latency-ms"),
 ])
 def test_a_bad_request_is_a_usage_error(args: list[str], message: str) -> None:

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -194,6 +194,16 @@ def track(controller: Controller, plant: Plant, ctx: ControlContext, task: Task
     return Errors.concat(registered), Errors.concat(truth)
 
 
+def _in_config_range(section: Any, name: str, value: float) -> float:
+    """``value`` if the daemon's config would accept it for ``name``, else ValueError: the
+    bench measures only what the daemon can be configured to run."""
+    spec = next(f for f in fields(section) if f.name == name).metadata
+    lo, hi = spec["lo"], spec["hi"]
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ValueError(f"{name} {value:g} is outside the config's [{lo}, {hi}]")
+    return value
+
+
 def run_plant_bench(models: list[Path], task_names: list[str], run_in_s: float,
                     speed_mm_s: float = 4.0, quick: bool = False, seed: int = 0,
                     drive_lag_s: float = 0.0, lead_max_s: float | None = None,
@@ -211,7 +221,8 @@ def run_plant_bench(models: list[Path], task_names: list[str], run_in_s: float,
     dome = Dome(config.safety.dome_radius_mm, config.safety.dome_height_mm)
     cfg = config.controllers
     if lead_max_s is not None:
-        cfg = replace(cfg, learned_lead_max_s=lead_max_s)
+        cfg = replace(cfg, learned_lead_max_s=_in_config_range(cfg, "learned_lead_max_s",
+                                                               lead_max_s))
     results: dict[str, Any] = {"plant_run_in_s": run_in_s, "plant_speed_mm_s": speed_mm_s,
                                "plant_quick": int(quick), "plant_drive_lag_s": drive_lag_s,
                                "plant_lead_max_s": cfg.learned_lead_max_s}
