@@ -545,10 +545,12 @@ class Daemon:
     def _estop_status(self) -> dict[str, Any]:
         assert self.robot is not None and self.pendant is not None
         latch = self.robot.latch
-        last = self.robot.stop_path.last_stop_s
+        path = self.robot.stop_path
+        last, at = path.last_stop_s, path.last_stop_at
         return {"latched": latch.tripped, "keyed": latch.keyed, "armed": latch.armed,
                 "reason": latch.reason if latch.tripped else None,
                 "last_stop_us": None if last is None else round(last * 1e6, 1),
+                "last_stop_at_s": at,
                 **self.pendant.status()}
 
     async def _api_status(self, params: Any) -> dict[str, Any]:

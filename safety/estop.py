@@ -71,9 +71,12 @@ class StopPath:
         self._send_stop = send_stop
         self._send_lock = send_lock
         self.last_stop_s: float | None = None     # duration of the last direct stop
+        #: time.monotonic() when it began: system-wide, so a bench in another process can
+        #: split its latency into the way to this thread, this, and the way to the bus
+        self.last_stop_at: float | None = None
 
     def stop(self, reason: str) -> None:
-        t0 = time.perf_counter()
+        t0 = time.monotonic()
         self.latch.trip(reason)
         got = self._send_lock.acquire(timeout=SEND_LOCK_WAIT_S)
         try:
@@ -83,7 +86,7 @@ class StopPath:
         finally:
             if got:
                 self._send_lock.release()
-        self.last_stop_s = time.perf_counter() - t0
+        self.last_stop_s, self.last_stop_at = time.monotonic() - t0, t0
         log.warning("estop.stop", reason=reason, stop_us=round(self.last_stop_s * 1e6, 1))
 
 

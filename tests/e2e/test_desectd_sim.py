@@ -274,6 +274,22 @@ def test_udp_stop_under_an_api_flood_and_no_replay_after_restart(workdir) -> Non
         assert d.stop() == 0
 
 
+def test_the_estop_bench_splits_every_stop_into_its_way_there_the_daemons_part_and_the_bus(
+        daemon_sim) -> None:
+    from safety.pendant import load_key
+    from tests.e2e.conftest import KEY_FILE
+    from tools.lib.estopbench import run_estop_bench
+
+    out = run_estop_bench(daemon_sim.client, load_key(KEY_FILE), trials=3, load=False)
+    assert out["estop_idle_trials"] == 3 and out["estop_idle_missed"] == 0
+    # the daemon began its stop after the datagram left and spent time on it
+    assert out["estop_idle_to_daemon_max_us"] > 0 and out["estop_idle_daemon_max_us"] > 0
+    est = daemon_sim.call("status")["safety"]["estop"]
+    assert est["last_stop_at_s"] < time.monotonic() and est["last_stop_us"] > 0
+    for part in ("to_daemon", "daemon"):              # parts of a whole, trial by trial
+        assert out[f"estop_idle_{part}_max_us"] <= out["estop_idle_max_us"]
+
+
 def _tracker(d, predicate, tries: int = 3000):
     for _ in range(tries):                            # each status is a round trip
         s = d.call("status")

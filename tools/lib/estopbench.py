@@ -3,6 +3,12 @@
 The observer is an independent python-can client of the simulator's hub, in this
 process; latency is measured on this process's monotonic clock from just before the
 ``sendto`` to the reception of the last of the axes' RPDOs carrying quick stop (0x02).
+Each trial is also split in three with the daemon's record of its stop
+(``status.safety.estop.last_stop_at_s``, ``last_stop_us``; CLOCK_MONOTONIC is one clock for
+every process): the way to the daemon's stop thread (the datagram, the thread's wake-up and
+its turn at the GIL), the daemon's stop itself (latch, RPDOs, SYNC written), and the way
+from there to the observer (the simulator's hub, which on the cart is the kernel's CAN
+stack, and this process's parsing).
 """
 
 from __future__ import annotations
@@ -72,6 +78,7 @@ def run_estop_bench(client: ApiClient, key: bytes | None, trials: int, load: boo
     bus = _observer(status)
     pendant = PendantClient("127.0.0.1", status["safety"]["estop"]["port"], key)
     latencies, misses = [], 0
+    parts: dict[str, list[float]] = {"to_daemon": [], "daemon": [], "to_observer": []}
     tag = "load" if load else "idle"
     try:
         for _ in range(trials):
@@ -87,13 +94,29 @@ def run_estop_bench(client: ApiClient, key: bytes | None, trials: int, load: boo
                 misses += 1
             else:
                 latencies.append(t1 - t0)
+                _split(client.call("status")["safety"]["estop"], t0, t1, parts)
             if load:
                 time.sleep(LOAD_S)                   # the next trial starts unloaded
     finally:
         pendant.close()
         bus.shutdown()
-    arr = np.array(latencies) * 1e6 if latencies else np.array([np.nan])
-    return {f"estop_{tag}_trials": trials, f"estop_{tag}_missed": misses,
-            f"estop_{tag}_p50_us": float(np.percentile(arr, 50)),
-            f"estop_{tag}_p99_us": float(np.percentile(arr, 99)),
-            f"estop_{tag}_max_us": float(arr.max())}
+    out: dict[str, float] = {f"estop_{tag}_trials": trials, f"estop_{tag}_missed": misses,
+                             **_percentiles(f"estop_{tag}", latencies)}
+    for name, values in parts.items():
+        out.update(_percentiles(f"estop_{tag}_{name}", values))
+    return out
+
+
+def _split(estop: dict[str, Any], t0: float, t1: float, parts: dict[str, list[float]]) -> None:
+    """One trial's three parts, from the daemon's record of the stop it made."""
+    began, took = estop["last_stop_at_s"], estop["last_stop_us"] * 1e-6
+    parts["to_daemon"].append(began - t0)
+    parts["daemon"].append(took)
+    parts["to_observer"].append(t1 - (began + took))
+
+
+def _percentiles(prefix: str, seconds: list[float]) -> dict[str, float]:
+    arr = np.array(seconds) * 1e6 if seconds else np.array([np.nan])
+    return {f"{prefix}_p50_us": float(np.percentile(arr, 50)),
+            f"{prefix}_p99_us": float(np.percentile(arr, 99)),
+            f"{prefix}_max_us": float(arr.max())}
