@@ -263,10 +263,12 @@ class Robot:
 
     def _send_stop_all(self) -> None:
         """The stop path's own bus writes (caller holds ``send_lock``), then a SYNC so the
-        synchronous RPDOs are applied now, not at the next cycle."""
-        for axis in self.axes:
-            axis.drive.send(self._stop_cw, axis.drive.position)
-        self.network.sync.transmit()
+        synchronous RPDOs are applied now, not at the next cycle; on a TCP bus (the
+        simulator) in one write, a hand-back of the GIL instead of eight."""
+        with corked(self.network.bus):
+            for axis in self.axes:
+                axis.drive.send(self._stop_cw, axis.drive.position)
+            self.network.sync.transmit()
 
     def _obey_latch(self) -> None:
         """Cycle: a trip of the latch (any thread) becomes the ESTOP state here."""

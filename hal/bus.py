@@ -43,29 +43,32 @@ class CorkingSocketcandBus(SocketCanDaemonBus):
     """socketcand whose frames sent inside :meth:`corked` leave in one TCP write.
 
     The cycle's seven RPDOs and the heartbeat were eight writes, each a system call and a
-    hand-back of the GIL that a slow host took milliseconds to return. Only the corking
-    thread's frames wait for the write; any other thread's (an e-stop's) go at once.
+    hand-back of the GIL that a slow host took milliseconds to return; the stop path's seven
+    quick stops and SYNC likewise. Each thread corks on its own: a stop that could not get
+    the send lock (a cycle hung inside its own cork) still sends its frames in one write,
+    and no thread's frames ever wait for another's cork.
     """
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
-        self._cork_owner: int | None = None
-        self._corked: list[str] = []
+        self._cork = threading.local()          # .lines: this thread's held frames, or None
 
     @contextmanager
     def corked(self) -> Iterator[None]:
-        self._corked, self._cork_owner = [], threading.get_ident()
+        held: list[str] = []
+        self._cork.lines = held
         try:
             yield
         finally:
-            self._cork_owner = None
-            if self._corked:
-                self._tcp_send("".join(self._corked))
+            self._cork.lines = None
+            if held:
+                self._tcp_send("".join(held))
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         line = convert_can_message_to_ascii_message(msg)
-        if self._cork_owner == threading.get_ident():
-            self._corked.append(line)
+        held = getattr(self._cork, "lines", None)
+        if held is not None:
+            held.append(line)
         else:
             self._tcp_send(line)
 

@@ -86,7 +86,8 @@ class StopPath:
         finally:
             if got:
                 self._send_lock.release()
-        self.last_stop_s, self.last_stop_at = time.monotonic() - t0, t0
+        self.last_stop_s = time.monotonic() - t0
+        self.last_stop_at = t0                    # second: a reader that sees it sees both
         log.warning("estop.stop", reason=reason, stop_us=round(self.last_stop_s * 1e6, 1))
 
 

@@ -287,7 +287,7 @@ def test_the_estop_bench_splits_every_stop_into_its_way_there_the_daemons_part_a
     est = daemon_sim.call("status")["safety"]["estop"]
     assert est["last_stop_at_s"] < time.monotonic() and est["last_stop_us"] > 0
     for part in ("to_daemon", "daemon"):              # parts of a whole, trial by trial
-        assert out[f"estop_idle_{part}_max_us"] <= out["estop_idle_max_us"]
+        assert out[f"estop_idle_{part}_max_us"] <= out["estop_idle_written_max_us"]
 
 
 def _tracker(d, predicate, tries: int = 3000):

@@ -47,6 +47,36 @@ def test_corked_frames_wait_for_the_end_and_other_threads_do_not(hub: CanHub) ->
         receiver.shutdown()
 
 
+def test_a_second_thread_corks_on_its_own_inside_anothers_cork(hub: CanHub) -> None:
+    """The stop path corks its quick stops while a hung cycle may be inside its own cork."""
+    sender = open_bus(_bus_config(hub))
+    receiver = can.Bus(interface="socketcand", host="127.0.0.1", port=hub.port, channel="x",
+                       tcp_tune=True)
+
+    def stop_frames() -> None:
+        with corked(sender):
+            for k in range(7):
+                sender.send(can.Message(arbitration_id=0x201 + k, data=[0x02, 0],
+                                        is_extended_id=False))
+            sender.send(can.Message(arbitration_id=0x080, data=[], is_extended_id=False))
+
+    try:
+        assert hub.wait_for_forwarding("x", 2, WAIT_S)
+        with corked(sender):
+            sender.send(can.Message(arbitration_id=0x301, data=[0x0F], is_extended_id=False))
+            stop = threading.Thread(target=stop_frames)
+            stop.start()
+            stop.join()
+            got = [receiver.recv(WAIT_S) for _ in range(8)]     # the stop's, at once
+            assert [m.arbitration_id for m in got if m is not None] == [
+                *range(0x201, 0x208), 0x080]
+        last = receiver.recv(WAIT_S)
+        assert last is not None and last.arbitration_id == 0x301     # the first cork's, after
+    finally:
+        sender.shutdown()
+        receiver.shutdown()
+
+
 def test_corked_is_a_no_op_on_other_buses() -> None:
     bus = can.Bus(interface="virtual", channel="cork-test")
     listener = can.Bus(interface="virtual", channel="cork-test")

@@ -78,7 +78,8 @@ def run_estop_bench(client: ApiClient, key: bytes | None, trials: int, load: boo
     bus = _observer(status)
     pendant = PendantClient("127.0.0.1", status["safety"]["estop"]["port"], key)
     latencies, misses = [], 0
-    parts: dict[str, list[float]] = {"to_daemon": [], "daemon": [], "to_observer": []}
+    parts: dict[str, list[float]] = {"to_daemon": [], "daemon": [], "written": [],
+                                     "to_observer": []}
     tag = "load" if load else "idle"
     try:
         for _ in range(trials):
@@ -94,7 +95,7 @@ def run_estop_bench(client: ApiClient, key: bytes | None, trials: int, load: boo
                 misses += 1
             else:
                 latencies.append(t1 - t0)
-                _split(client.call("status")["safety"]["estop"], t0, t1, parts)
+                _split(_record_of_stop_after(client, t0), t0, t1, parts)
             if load:
                 time.sleep(LOAD_S)                   # the next trial starts unloaded
     finally:
@@ -107,11 +108,22 @@ def run_estop_bench(client: ApiClient, key: bytes | None, trials: int, load: boo
     return out
 
 
+def _record_of_stop_after(client: ApiClient, t0: float, tries: int = 100) -> dict[str, Any]:
+    """status.safety.estop once it records a stop begun after ``t0``: the frames can reach
+    the observer before the stop thread has written down its times."""
+    for _ in range(tries):                           # each a round trip to the daemon
+        estop = client.call("status")["safety"]["estop"]
+        if estop["last_stop_at_s"] is not None and estop["last_stop_at_s"] >= t0:
+            return estop
+    raise RuntimeError("the daemon never recorded the stop the bus showed")
+
+
 def _split(estop: dict[str, Any], t0: float, t1: float, parts: dict[str, list[float]]) -> None:
     """One trial's three parts, from the daemon's record of the stop it made."""
     began, took = estop["last_stop_at_s"], estop["last_stop_us"] * 1e-6
     parts["to_daemon"].append(began - t0)
     parts["daemon"].append(took)
+    parts["written"].append(began + took - t0)
     parts["to_observer"].append(t1 - (began + took))
 
 
