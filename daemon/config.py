@@ -114,6 +114,9 @@ class EstopConfig:
     reaction: Literal["quick_stop", "disable_voltage"] = _spec(
         "quick_stop", doc="quick stop ramps down, then torque off at standstill; "
                           "disable_voltage takes the torque off at once")
+    realtime_priority: int = _spec(0, lo=0, hi=99, doc="SCHED_FIFO priority of the UDP stop "
+                                   "thread (needs LimitRTPRIO or CAP_SYS_NICE; refused: "
+                                   "logged, normal priority); 0 = normal scheduling")
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,6 @@ body overruns, the missed deadlines are skipped and counted, never burst.
 from __future__ import annotations
 
 import ctypes
-import os
 import threading
 import time
 from collections import deque
@@ -18,6 +17,8 @@ from typing import Callable
 
 import numpy as np
 import structlog
+
+from daemon.realtime import request_fifo
 
 log = structlog.get_logger(__name__)
 
@@ -136,13 +137,7 @@ class CycleThread:
             ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0)
         except (OSError, AttributeError):
             log.info("cycle.timerslack_unavailable")
-        if self._rt_priority <= 0:
-            return
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._rt_priority))
-            log.info("cycle.realtime", priority=self._rt_priority)
-        except (PermissionError, OSError) as exc:
-            log.info("cycle.realtime_unavailable", reason=str(exc))
+        request_fifo(self._rt_priority, "cycle")
 
     def _run(self) -> None:
         self._try_realtime()

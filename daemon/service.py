@@ -91,7 +91,7 @@ def make_pendant(config: Config, robot: Robot) -> PendantListener:
                          else default_counter_path())
     verifier = Verifier(key, store.load())
     return PendantListener(est.bind, est.port, verifier, store, robot.stop_path,
-                           est.heartbeat_timeout_ms / 1000.0)
+                           est.heartbeat_timeout_ms / 1000.0, est.realtime_priority)
 
 
 def make_cycle(config: Config, network: canopen.Network, robot: Robot) -> CycleThread:

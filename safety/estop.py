@@ -19,6 +19,7 @@ from typing import Any
 
 import structlog
 
+from daemon.realtime import request_fifo
 from safety.pendant import CounterStore, Kind, Verifier
 
 log = structlog.get_logger(__name__)
@@ -95,8 +96,10 @@ class PendantListener:
     """UDP listener thread: STOP, BEAT and ARM! per CONTRACT.md."""
 
     def __init__(self, bind: str, port: int, verifier: Verifier, store: CounterStore,
-                 stop_path: StopPath, heartbeat_timeout_s: float = 0.0) -> None:
+                 stop_path: StopPath, heartbeat_timeout_s: float = 0.0,
+                 realtime_priority: int = 0) -> None:
         self._verifier = verifier
+        self._realtime_priority = realtime_priority
         self._store = store
         self._stop_path = stop_path
         self._hb_timeout = heartbeat_timeout_s
@@ -110,6 +113,7 @@ class PendantListener:
         self.changed = threading.Condition()     # notified after every datagram (tools, tests)
         self.last_beat: float | None = None
         self._beat_lost = False
+        self.realtime = False                    # runs under SCHED_FIFO (status)
 
     def _poll_interval(self) -> float:
         return max(0.005, min(0.05, self._hb_timeout / 4)) if self._hb_timeout > 0 else 0.5
@@ -124,6 +128,7 @@ class PendantListener:
         self._sock.close()
 
     def _run(self) -> None:
+        self.realtime = request_fifo(self._realtime_priority, "estop-udp")
         started = time.monotonic()
         while not self._closing.is_set():
             try:
@@ -181,4 +186,4 @@ class PendantListener:
                 "arms": self.stats["arm"], "heartbeat_lost": self.stats["heartbeat_lost"],
                 "rejected": rejected, "rejected_total": sum(rejected.values()),
                 "heartbeat_age_ms": None if age is None else round(age, 1),
-                "last_counter": self._verifier.last_counter}
+                "last_counter": self._verifier.last_counter, "realtime": self.realtime}

@@ -1,0 +1,29 @@
+"""Real-time scheduling for the few threads whose wake-up latency is a safety figure.
+
+SCHED_FIFO lets a woken thread take a core at once instead of waiting for the time-sharing
+scheduler; it needs CAP_SYS_NICE or an RLIMIT_RTPRIO (deploy/desectd.service sets
+LimitRTPRIO=90). Where it is refused the thread runs on at normal priority and says so in
+the log: a missing privilege must never stop the daemon from starting.
+"""
+
+from __future__ import annotations
+
+import os
+
+import structlog
+
+log = structlog.get_logger(__name__)
+
+
+def request_fifo(priority: int, what: str) -> bool:
+    """Put the calling thread under SCHED_FIFO at ``priority`` (1-99; 0 = leave it);
+    True if it now runs so."""
+    if priority <= 0:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError) as exc:
+        log.info("realtime.unavailable", thread=what, priority=priority, reason=str(exc))
+        return False
+    log.info("realtime.fifo", thread=what, priority=priority)
+    return True

@@ -1,0 +1,41 @@
+"""daemon.realtime: SCHED_FIFO for the calling thread where allowed, never a failed start."""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import pytest
+
+from daemon import realtime
+
+
+def _in_thread(fn):
+    """Run ``fn`` in a fresh thread (the policy is per thread) and return its result."""
+    out: list = []
+    t = threading.Thread(target=lambda: out.append(fn()))
+    t.start()
+    t.join(10)
+    return out[0]
+
+
+def test_zero_leaves_the_thread_as_it_is() -> None:
+    def ask():
+        return realtime.request_fifo(0, "test"), os.sched_getscheduler(0)
+    assert _in_thread(ask) == (False, os.SCHED_OTHER)
+
+
+def test_a_refused_request_runs_on_at_normal_priority(monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(*_args):
+        raise PermissionError(1, "Operation not permitted")
+    monkeypatch.setattr(realtime.os, "sched_setscheduler", refuse)
+    assert _in_thread(lambda: realtime.request_fifo(80, "test")) is False
+
+
+def test_a_granted_request_puts_only_the_calling_thread_under_fifo() -> None:
+    def ask():
+        granted = realtime.request_fifo(10, "test")
+        return granted, os.sched_getscheduler(0)
+    granted, policy = _in_thread(ask)
+    assert policy == (os.SCHED_FIFO if granted else os.SCHED_OTHER)
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER          # this thread untouched
