@@ -94,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=positive_int, default=DEFAULT_THREADS,
                    help=f"torch CPU threads (default {DEFAULT_THREADS}; see below)")
     p.add_argument("--max-samples", type=positive_int,
-                   help="use only the first N samples (quick runs)")
+                   help="use only the first N samples of each recording (quick runs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--ablation", action="store_true",
                    help="instead of --kind: the Table III grid, GRU/LSTM x hidden 64/128/256 "
