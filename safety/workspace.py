@@ -52,11 +52,8 @@ class Dome:
                 f"φ{2 * self.radius_mm:.0f} × {self.height_mm:.0f} mm")
 
 
-#: A bending this close past the limit is on it: inverse kinematics projects onto the limit
-#: radially, and the counts → joints round trip then reads a third of such poses a few ulps
-#: past it, which the cycle would have counted as a violation (a Jacobian fallback steering
-#: along the limit latched FAULT after 3 cycles on task B). 1e-9 rad = 6e-8°: rounding only.
-ROUNDING_RAD = 1e-9
+#: Floating-point slack on top of the counts' own (see ``BendingLimit.rounding_rad``).
+FLOAT_RAD = 1e-9
 
 
 class BendingLimit:
@@ -67,6 +64,16 @@ class BendingLimit:
         self._to_counts = counts_matrix(geom, counts_per_unit)
         self._to_joints = np.linalg.inv(self._to_counts)
         self.max_rad = math.radians(max_bend_deg)
+        #: A bending this close past the limit is on it: the most that rounding every axis
+        #: to whole counts can add (half a count each). Commands are whole counts, so a
+        #: target scaled back onto the limit lands up to this far past it; counted as a
+        #: violation it latched FAULT when a controller held a segment on the limit for 3
+        #: cycles (task B, "segment 2 bending 90.0° exceeds 90°": 1.2e-6 rad past after
+        #: rounding). Per segment (its two rows of the counts → joints map).
+        half_counts = 0.5 * math.sqrt(len(counts_per_unit))
+        self.rounding_rad = tuple(
+            float(np.linalg.norm(self._to_joints[rows], 2)) * half_counts + FLOAT_RAD
+            for rows in (slice(0, 2), slice(2, 4)))
 
     def bends(self, counts6: Sequence[float]) -> tuple[float, float]:
         """Total bending (rad) of segment 1 and 2 at these counts."""
@@ -84,13 +91,16 @@ class BendingLimit:
         (an allowance above ``present`` would let it creep past the limit step by step)."""
         q = self._to_joints @ np.asarray(counts6, dtype=float)
         wanted = (math.hypot(q[0], q[1]), math.hypot(q[2], q[3]))
-        if max(wanted) <= self.max_rad + ROUNDING_RAD:   # the common case: nothing to do
+        on_limit = [self.max_rad + r for r in self.rounding_rad]
+        if wanted[0] <= on_limit[0] and wanted[1] <= on_limit[1]:   # the common case
             return list(counts6), None
         there = self.bends(present) if present is not None else (0.0, 0.0)
         violation = None
         for seg, (i, j) in enumerate(((0, 1), (2, 3)), start=1):
-            bend, limit = wanted[seg - 1], max(self.max_rad, there[seg - 1])
-            if bend > limit + ROUNDING_RAD:
+            bend, held = wanted[seg - 1], there[seg - 1]
+            # on the limit within rounding, or no further than where it is already held
+            if bend > max(on_limit[seg - 1], held + FLOAT_RAD):
+                limit = max(self.max_rad, held)
                 q[i] *= limit / bend
                 q[j] *= limit / bend
                 violation = (f"segment {seg} bending {math.degrees(bend):.1f}° exceeds "

@@ -79,6 +79,28 @@ def test_a_segment_held_at_the_limit_does_not_creep_past_it_when_asked_again_and
     assert limit.bends(present)[0] <= limit.bends(start)[0] + 1e-12
 
 
+def test_a_target_clipped_onto_the_limit_and_rounded_to_whole_counts_is_on_it() -> None:
+    """The cycle sends whole counts: scaled back onto the limit and rounded, a target lands
+    up to a count's worth past it (task B, 1.2e-6 rad), which was counted as a violation
+    and latched FAULT after 3 cycles. Rounding is on the limit; a real excess is not."""
+    geom = RobotGeometry()
+    limit = BendingLimit(geom, CPU, max_bend_deg=90.0)
+    rng = np.random.default_rng(1)
+    worst = 0.0
+    for _ in range(500):
+        angle = rng.uniform(0.0, 2 * math.pi)
+        bend = math.radians(rng.uniform(90.5, 99.0))
+        q = [0.3 * math.cos(angle), 0.3 * math.sin(angle), bend * math.cos(angle),
+             bend * math.sin(angle), rng.uniform(-20, 20), rng.uniform(0, 10)]
+        clipped, violation = limit.clip(list(joints_to_counts(q, geom, CPU)), [0.0] * 6)
+        assert violation is not None
+        sent = [float(round(c)) for c in clipped]
+        worst = max(worst, limit.bends(sent)[1] - limit.max_rad)
+        assert limit.clip(sent, [0.0] * 6) == (sent, None)
+    assert worst > 1e-9                              # rounding did land past it
+    assert max(limit.rounding_rad) < math.radians(0.001)
+
+
 def test_a_pose_projected_onto_the_limit_is_on_it_not_past_it() -> None:
     """Inverse kinematics projects a bending past the limit radially onto it; read back from
     counts, a third of such poses came out a few ulps past, and a Jacobian controller
