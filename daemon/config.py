@@ -312,6 +312,15 @@ def _check_scalar(value: Any, tp: Any, where: str) -> Any:
     raise TypeError(f"unsupported config type {tp!r} at {where}")  # a bug in this module
 
 
+def out_of_range(f: dataclasses.Field[Any], value: float) -> tuple[Any, Any] | None:
+    """The field's allowed [lo, hi] when ``value`` lies outside it, else None (also for tools
+    that set a value without a file, so they accept only what a config file could say)."""
+    lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        return lo, hi
+    return None
+
+
 def _key(source: str, prefix: str, name: str) -> str:
     return f"{source}: {prefix}.{name}" if prefix else f"{source}: {name}"
 
@@ -345,9 +354,9 @@ def _build(cls: type, data: Any, source: str, prefix: str = "") -> Any:
                                  for i, v in enumerate(value))
         else:
             value = _check_scalar(value, tp, where)
-            lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
-            if (lo is not None and value < lo) or (hi is not None and value > hi):
-                raise ConfigError(f"{where}: {value!r} is outside [{lo}, {hi}]")
+            bounds = out_of_range(f, value)
+            if bounds is not None:
+                raise ConfigError(f"{where}: {value!r} is outside [{bounds[0]}, {bounds[1]}]")
             kwargs[name] = value
     return cls(**kwargs)
 

@@ -74,6 +74,7 @@ class BendingLimit:
         self.rounding_rad = tuple(
             float(np.linalg.norm(self._to_joints[rows], 2)) * half_counts + FLOAT_RAD
             for rows in (slice(0, 2), slice(2, 4)))
+        self._on_limit = tuple(self.max_rad + r for r in self.rounding_rad)
 
     def bends(self, counts6: Sequence[float]) -> tuple[float, float]:
         """Total bending (rad) of segment 1 and 2 at these counts."""
@@ -91,7 +92,7 @@ class BendingLimit:
         (an allowance above ``present`` would let it creep past the limit step by step)."""
         q = self._to_joints @ np.asarray(counts6, dtype=float)
         wanted = (math.hypot(q[0], q[1]), math.hypot(q[2], q[3]))
-        on_limit = [self.max_rad + r for r in self.rounding_rad]
+        on_limit = self._on_limit
         if wanted[0] <= on_limit[0] and wanted[1] <= on_limit[1]:   # the common case
             return list(counts6), None
         there = self.bends(present) if present is not None else (0.0, 0.0)

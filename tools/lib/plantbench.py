@@ -47,7 +47,7 @@ from controllers.kinematics import quaternion_to_matrix
 from controllers.learned_io import nominal_counts
 from controllers.onnx_policy import LearnedController, load_model
 from controllers.trajectory import CountsPath
-from daemon.config import Config, load_config
+from daemon.config import Config, load_config, out_of_range
 from daemon.controllers import learned_hybrid
 from hal.registration import Registration
 from hal.sim.tracker_model import MeasurementModel
@@ -197,10 +197,9 @@ def track(controller: Controller, plant: Plant, ctx: ControlContext, task: Task
 def _in_config_range(section: Any, name: str, value: float) -> float:
     """``value`` if the daemon's config would accept it for ``name``, else ValueError: the
     bench measures only what the daemon can be configured to run."""
-    spec = next(f for f in fields(section) if f.name == name).metadata
-    lo, hi = spec["lo"], spec["hi"]
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise ValueError(f"{name} {value:g} is outside the config's [{lo}, {hi}]")
+    bounds = out_of_range(next(f for f in fields(section) if f.name == name), value)
+    if bounds is not None:
+        raise ValueError(f"{name} {value:g} is outside the config's [{bounds[0]}, {bounds[1]}]")
     return value
 
 

@@ -173,8 +173,8 @@ def split_blocks(windows: Windows, n_samples: int,
 
 
 def merge_splits(splits: Sequence[Split], sample_counts: Sequence[int]) -> Split:
-    """One split of several recordings' splits: windows joined per part, each recording's
-    sample indices (targets, blocks) shifted past the recordings before it."""
+    """One split of the recordings' splits (one: the same): windows joined per part, each
+    recording's sample indices (targets, blocks) shifted past the recordings before it."""
     offsets = np.cumsum([0, *sample_counts[:-1]])
     parts = []
     for name in SPLITS:
@@ -206,6 +206,4 @@ def prepare(data: Sequence[str | Path], config: str | Path, max_samples: int | N
                 with_pose_delay(rec.dataset, rec.pose_delay_s), ctx), len(rec.dataset)))
         except ValueError as exc:
             raise ValueError(f"{rec.path}: {exc}") from None
-    split = splits[0] if len(splits) == 1 else merge_splits(
-        splits, [len(rec.dataset) for rec in recordings.items])
-    return recordings, ctx, split
+    return recordings, ctx, merge_splits(splits, [len(rec.dataset) for rec in recordings.items])
