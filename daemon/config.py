@@ -163,6 +163,9 @@ class TrackerConfig:
     rate_hz: float = _spec(40.0, lo=1.0, hi=100.0)
     handle: int = _spec(0, lo=0, hi=15, doc="which of the device's handles is the tip sensor")
     registration: str = _spec("", doc="tracker-to-task calibration file, relative to this file")
+    realtime_priority: int = _spec(0, lo=0, hi=99, doc="SCHED_FIFO priority of the serial "
+                                   "I/O thread (a late poll misses frames: BX returns only the "
+                                   "latest); 0 = normal scheduling")
 
 
 @dataclass(frozen=True)

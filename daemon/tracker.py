@@ -23,7 +23,8 @@ class Tracker:
     def __init__(self, cfg: TrackerConfig, port: str, registration: Registration) -> None:
         self.cfg = cfg
         self.registration = registration
-        self.driver = AuroraDriver(port, cfg.baud, rate_hz=cfg.rate_hz)
+        self.driver = AuroraDriver(port, cfg.baud, rate_hz=cfg.rate_hz,
+                                   realtime_priority=cfg.realtime_priority)
         self._pose_cache: tuple[Any, dict[str, Any] | None] | None = None
 
     def start(self) -> None:
@@ -88,4 +89,5 @@ class Tracker:
                 "reason": reason, "port": self.driver.port,
                 "connected": self.driver.connected,
                 "counts": dict(self.driver.counts),
+                "realtime": self.driver.realtime,
                 "registration_residual_mm": self.registration.residual_mm}

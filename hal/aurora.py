@@ -40,8 +40,10 @@ from dataclasses import dataclass
 import serial
 import structlog
 
+from daemon.realtime import request_fifo
 from hal.ndi import (
     BX_START,
+    FRAME_STEP,
     RESET_REPLY,
     SYS_HARDWARE_CHANGE,
     SYS_HARDWARE_FAILURE,
@@ -102,6 +104,11 @@ class _NoReply(Exception):
         self.partial = partial
 
 
+def _frames_between(earlier: int, later: int) -> int:
+    """Device frames produced between two frame numbers read in turn (uint32 wrap-around)."""
+    return max(0, (later - earlier) % 2 ** 32 // FRAME_STEP - 1)
+
+
 def _is_pty(port: str) -> bool:
     return os.path.realpath(port).startswith("/dev/pts/")
 
@@ -144,13 +151,17 @@ class AuroraDriver:
     ``start()`` starts the thread; consume with ``async for s in driver.poses()`` or, from a
     thread, ``q = driver.subscribe()`` and ``q.get()`` (None once closed). ``close()`` stops.
     ``latest`` is the newest sample; ``counts`` counts samples by reason (``valid`` for valid
-    ones), ``connections`` and ``repolls``; ``device_info`` has VER, APIREV and the handles.
+    ones), ``connections``, ``repolls`` and ``missed_frames`` (device frames between two that
+    were read, never seen: BX returns only the latest one); ``device_info`` has VER, APIREV
+    and the handles. ``realtime_priority`` (1-99) asks SCHED_FIFO for the I/O thread, so a
+    busy machine delays its polls less (refused: logged, normal priority; ``realtime``).
     """
 
     def __init__(self, port: str, baud: int = 115200, *, rate_hz: float = 40.0,
                  change_baud: bool | None = None, reset: str = "auto",
                  reply_timeout_s: float = 0.5, reset_timeout_s: float = 7.0,
-                 retry_interval_s: float = 0.5, stale_after_s: float | None = None) -> None:
+                 retry_interval_s: float = 0.5, stale_after_s: float | None = None,
+                 realtime_priority: int = 0) -> None:
         if baud not in COMM_BAUD_CODES:
             raise ValueError(f"baud {baud} is not an NDI COMM rate {sorted(COMM_BAUD_CODES)}")
         if reset not in ("auto", "break", "command"):
@@ -164,6 +175,8 @@ class AuroraDriver:
         self.reset_timeout_s = reset_timeout_s
         self.retry_interval_s = retry_interval_s
         self.stale_after_s = 3.0 / rate_hz if stale_after_s is None else stale_after_s
+        self.realtime_priority = realtime_priority
+        self.realtime = False
         self.device_info: dict[str, object] = {}
         self.latest: TrackerSample | None = None
         self.counts: collections.Counter[str] = collections.Counter()
@@ -280,6 +293,7 @@ class AuroraDriver:
     # -- the I/O thread -------------------------------------------------------------------
 
     def _run(self) -> None:
+        self.realtime = request_fifo(self.realtime_priority, "aurora")
         reported = False                # the current outage has been logged as a warning
         while not self._stop.is_set():
             try:
@@ -448,6 +462,8 @@ class AuroraDriver:
                     last_new = now
                 due = now + period / 4
                 continue
+            if frame is not None and last_frame is not None:
+                self.counts["missed_frames"] += _frames_between(last_frame, frame)
             last_frame, last_new = frame, now
             handles = list(reply.handles)
             self._publish(frame, handles, _classify(handles, reply.system_status))

@@ -39,7 +39,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 __all__ = [
-    "BX_START", "OKAY_REPLY", "RESET_REPLY", "QUATERNION_TOLERANCE",
+    "BX_START", "FRAME_STEP", "OKAY_REPLY", "RESET_REPLY", "QUATERNION_TOLERANCE",
     "PORT_OCCUPIED", "PORT_SWITCH_1", "PORT_SWITCH_2", "PORT_SWITCH_3", "PORT_INITIALIZED",
     "PORT_ENABLED", "PORT_OUT_OF_VOLUME", "PORT_PARTIALLY_OUT_OF_VOLUME", "PORT_BROKEN_SENSOR",
     "PORT_PROCESSING_EXCEPTION",
@@ -130,6 +130,10 @@ def crc_hex(data: bytes | str) -> str:
 
 # ---------------------------------------------------------------------------------------------
 # Status bits and error codes
+
+# A fresh device frame advances the frame number by this much (recorded Aurora sessions,
+# shared/reference/ndi.md §8): a larger step means frames the host never saw.
+FRAME_STEP = 8
 
 PORT_OCCUPIED = 0x0001
 PORT_SWITCH_1 = 0x0002

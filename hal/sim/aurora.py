@@ -47,6 +47,7 @@ import structlog
 
 from daemon.logs import configure_logging
 from hal.ndi import (
+    FRAME_STEP,
     PORT_OUT_OF_VOLUME,
     RESET_REPLY,
     HandlePose,
@@ -63,12 +64,11 @@ from hal.ndi import (
 )
 from hal.sim.tracker_model import LissajousPose, MeasurementModel, PoseSource
 
-__all__ = ["AuroraDevice", "AuroraSim", "FRAME_STEP", "SENSOR_HANDLE", "main"]
+__all__ = ["AuroraDevice", "AuroraSim", "SENSOR_HANDLE", "main"]
 
 log = structlog.get_logger("aurora_sim")
 
 SENSOR_HANDLE = 0x0A
-FRAME_STEP = 8             # frame-number increment per fresh sample (ndi.md §8)
 _MAX_COMMAND = 1024        # bytes without CR before the device gives up on a command
 _TRUTH_FRAMES = 4096       # true poses kept for ground-truth look-ups (~100 s at 40 Hz)
 _GARBAGE_BURST = 512       # bytes per SIGUSR2

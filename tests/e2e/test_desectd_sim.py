@@ -298,6 +298,23 @@ def _tracker(d, predicate, tries: int = 3000):
     raise AssertionError(s["tracker"])
 
 
+def test_the_tracker_bench_accounts_for_every_frame_the_device_produced(daemon_sim) -> None:
+    from tools.lib.trackerbench import run_daemon_tracker_bench
+
+    _tracker(daemon_sim, lambda s: s["tracker"]["valid"])
+    out = run_daemon_tracker_bench(daemon_sim.client, seconds=1.0)
+    produced = out["daemon_tracker_frames_expected"]
+    assert produced >= 20                             # 40 Hz for a second
+    seen = out["daemon_tracker_frames_received"] + out["daemon_tracker_invalid_samples"]
+    # each produced frame was read or counted missed (counts and frame number are read a
+    # moment apart, at both ends)
+    assert abs(seen + out["daemon_tracker_frames_lost"] - produced) <= 2, out
+    assert out["daemon_tracker_reconnects"] == 0
+    status = daemon_sim.call("status")["tracker"]
+    assert "missed_frames" in status["counts"]        # counted from the second frame on
+    assert isinstance(status["realtime"], bool)
+
+
 def test_the_daemon_reads_the_simulated_aurora_in_the_task_frame(daemon_sim) -> None:
     import numpy as np
     s = _tracker(daemon_sim, lambda s: s["tracker"]["valid"])

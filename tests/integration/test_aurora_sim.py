@@ -22,7 +22,8 @@ from pathlib import Path
 import pytest
 
 from hal.aurora import AuroraDriver, TrackerSample
-from hal.sim.aurora import FRAME_STEP, AuroraSim
+from hal.ndi import FRAME_STEP
+from hal.sim.aurora import AuroraSim
 from hal.sim.tracker_model import rotation_error_deg
 
 pytestmark = pytest.mark.timeout(30)
@@ -190,6 +191,18 @@ def test_frozen_device_gives_stale_samples(tmp_path: Path) -> None:
             assert s.reason == "stale" and s.frame_number == first.frame_number
             assert s.handles == []
         assert s.time_monotonic - first.time_monotonic >= 3 * driver.stale_after_s
+
+
+def test_device_frames_the_driver_never_read_are_counted_missed(tmp_path: Path) -> None:
+    now = [5.0]                                  # the device's clock, moved by the test only
+    with AuroraSim(tmp_path / "aurora", clock=lambda: now[0]) as sim, \
+            AuroraDriver(str(sim.link), retry_interval_s=0.05, stale_after_s=60.0) as driver:
+        q = driver.subscribe()
+        first = until(q, valid)[-1]
+        now[0] += 5.5 / sim.device.rate_hz       # five frames pass; BX shows only the last
+        later = until(q, lambda s: s.valid and s.frame_number != first.frame_number)[-1]
+        assert later.frame_number == first.frame_number + 5 * FRAME_STEP
+        assert driver.counts["missed_frames"] == 4
 
 
 def test_break_lost_on_a_pty_falls_back_to_reset_command(tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from hal.ndi import (
+    FRAME_STEP,
     OKAY_REPLY,
     RESET_REPLY,
     encode_command,
@@ -21,7 +22,7 @@ from hal.ndi import (
     parse_reply,
     parse_tx,
 )
-from hal.sim.aurora import FRAME_STEP, SENSOR_HANDLE, AuroraDevice
+from hal.sim.aurora import SENSOR_HANDLE, AuroraDevice
 from hal.sim.tracker_model import (
     PLANAR_CUBE,
     LissajousPose,

@@ -1,4 +1,5 @@
-"""Tracker stream: the simulated Aurora in its own process, read by the daemon's driver.
+"""Tracker stream: the simulated Aurora in its own process, read by the daemon's driver
+(``run_tracker_bench``), or the tracker of a whole ``desectd`` (``run_daemon_tracker_bench``).
 
 Frame numbers step by 8 per frame at the device rate (NDI), so a gap larger than one step
 is a lost frame; the driver reports each new frame once.
@@ -12,13 +13,14 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from daemon.client import ApiClient
 from hal.aurora import AuroraDriver
+from hal.ndi import FRAME_STEP
 from tools.lib.toolenv import ROOT
-
-FRAME_STEP = 8
 
 
 def run_tracker_bench(seconds: float, rate_hz: float = 40.0) -> dict[str, float]:
@@ -63,3 +65,40 @@ def run_tracker_bench(seconds: float, rate_hz: float = 40.0) -> dict[str, float]
             "tracker_interval_p50_ms": float(np.percentile(gaps, 50)),
             "tracker_interval_p99_ms": float(np.percentile(gaps, 99)),
             "tracker_interval_max_ms": float(gaps.max())}
+
+
+def run_daemon_tracker_bench(client: ApiClient, seconds: float) -> dict[str, float]:
+    """The tracker as the daemon receives it, read from ``status.tracker`` (its driver's
+    counts and frame numbers) at the start and after ``seconds``, the 250 Hz cycle running."""
+    first = _tracker_status(client, need_frame=True)
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:                 # status read once a second, as a UI does
+        time.sleep(min(1.0, max(0.0, t_end - time.monotonic())))
+        _tracker_status(client)
+    last = _tracker_status(client, need_frame=True)
+    counts = {k: last["counts"].get(k, 0) - first["counts"].get(k, 0)
+              for k in set(first["counts"]) | set(last["counts"])}
+    produced = ((last["frame_number"] - first["frame_number"]) % 2 ** 32) // FRAME_STEP
+    invalid = sum(v for k, v in counts.items()
+                  if k not in ("valid", "connections", "repolls", "missed_frames"))
+    return {"daemon_tracker_seconds": seconds,
+            "daemon_tracker_frames_received": counts.get("valid", 0),
+            "daemon_tracker_frames_expected": produced,
+            "daemon_tracker_frames_lost": counts.get("missed_frames", 0),
+            "daemon_tracker_invalid_samples": invalid,
+            "daemon_tracker_reconnects": counts.get("connections", 0),
+            "daemon_tracker_realtime": int(bool(last.get("realtime")))}
+
+
+def _tracker_status(client: ApiClient, need_frame: bool = False,
+                    timeout: float = 10.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while True:
+        tracker = client.call("status")["tracker"]
+        if tracker is None:
+            raise SystemExit("the daemon has no tracker (tracker.enabled = false)")
+        if not need_frame or tracker["frame_number"] is not None:
+            return tracker
+        if time.monotonic() > deadline:
+            raise SystemExit("the daemon's tracker reports no frame")
+        time.sleep(0.1)
