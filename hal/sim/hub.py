@@ -19,6 +19,10 @@ Semantics:
   reset right after connecting) still hears the answers.
   :meth:`CanHub.forwarding_clients` / :meth:`CanHub.wait_for_forwarding` tell
   when a client receives live.
+* A client's frames reach the other TCP clients before the in-process members
+  (:meth:`CanHub.attach`, the simulator's drives) act on them: on a wire every node
+  sees a frame at once, and the drives' work on a SYNC (seven TPDOs) must not delay
+  what an observer sees.
 * Bus load is accounted per channel with worst-case stuffed frame lengths over
   a sliding 1 s window.  ``frames_total`` counts every frame put on the bus,
   dropped ones included (a lost frame still occupied the wire).
@@ -139,6 +143,10 @@ class CanHub:
         self._thread: HubThread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread_id: int | None = None
+        self._unflushed: list[_Client] = []          # receivers with queued lines (loop only)
+        # while a client's read is processed: frames for in-process members, delivered after
+        # the TCP receivers' write (loop only)
+        self._local_pending: list[tuple[list[LocalPort], tuple[Any, ...]]] | None = None
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -294,7 +302,7 @@ class CanHub:
                 if not chunk:
                     break
                 buf += chunk
-                self._process_buffer(client, buf)
+                self._process_read(client, buf)
         except (ConnectionError, OSError) as exc:
             log.info("can hub client %s connection error: %r", client.peer, exc)
         finally:
@@ -312,6 +320,18 @@ class CanHub:
                 client.channel.clients.discard(client)
             client.forwarding = False
             self._changed.notify_all()
+
+    def _process_read(self, client: _Client, buf: bytearray) -> None:
+        """One read's commands: the TCP receivers get its frames in one write at once, then
+        the in-process members act on them (their answers go out on the next loop turn)."""
+        self._local_pending = []
+        try:
+            self._process_buffer(client, buf)
+        finally:
+            pending, self._local_pending = self._local_pending, None
+        self._flush_all()
+        for ports, frame in pending:
+            self._deliver_local(ports, *frame)
 
     def _process_buffer(self, client: _Client, buf: bytearray) -> None:
         """Execute every complete ``< ... >`` command in ``buf``; keep the rest.
@@ -435,11 +455,22 @@ class CanHub:
             ports = [p for p in chan.ports if p is not sender]
         for receiver in receivers:
             self._queue(receiver, line)
+        if not ports:
+            return
+        if self._local_pending is not None:       # a TCP client's read: after its write
+            self._local_pending.append((ports, (can_id, extended, data, wall)))
+        else:
+            self._deliver_local(ports, can_id, extended, data, wall)
+
+    @staticmethod
+    def _deliver_local(ports: list[LocalPort], can_id: int, extended: bool, data: bytes,
+                       wall: float) -> None:
         for port in ports:
             try:
                 port.on_frame(can_id, extended, data, wall)
             except Exception:                     # a member's bug must not stop the bus
-                log.exception("can hub local port on %s failed on frame 0x%X", chan.name, can_id)
+                log.exception("can hub local port on %s failed on frame 0x%X", port.channel,
+                              can_id)
 
     def attach(self, channel: str, on_frame: FrameCallback) -> LocalPort:
         """Join ``channel`` in-process: ``on_frame`` runs on the hub's loop thread.
@@ -464,12 +495,21 @@ class CanHub:
         """Queue a frame or a reply without awaiting, so a slow reader never stalls the bus.
 
         What one loop turn queues goes out in one write, in order: the seven TPDOs that answer
-        a SYNC then cost the reader one wake-up and one segment instead of seven.
+        a SYNC then cost the reader one wake-up and one segment instead of seven. (A client's
+        read is written out as soon as it is parsed, before the drives act on it.)
         """
-        if not receiver.outgoing:
+        if not self._unflushed:
             assert self._loop is not None
-            self._loop.call_soon(self._flush, receiver)
+            self._loop.call_soon(self._flush_all)
+        if not receiver.outgoing:
+            self._unflushed.append(receiver)
         receiver.outgoing.append(line)
+
+    def _flush_all(self) -> None:
+        """Write every receiver's queued lines (a no-op when they went out already)."""
+        receivers, self._unflushed = self._unflushed, []
+        for receiver in receivers:
+            self._flush(receiver)
 
     def _flush(self, receiver: _Client) -> None:
         lines, receiver.outgoing = receiver.outgoing, []
