@@ -630,6 +630,9 @@ def test_software_limits_clip_the_target_and_set_bit_11(bench: Bench) -> None:
     assert bench.read(nid, 0x607A) == -1_000 and bench.sw(nid) & 0x0800
     wait_for(lambda: settled_at(bench, nid, -1_000), what="move to the lower limit")
     assert [bench.read(nid, 0x6064) for _ in range(3)] == [-1_000] * 3
+    bench.write(nid, 0x607D, 10_000, sub=2)          # a new limit counts from the next target
+    bench.write(nid, 0x607A, 5_000)
+    assert bench.read(nid, 0x607A) == 5_000 and not bench.sw(nid) & 0x0800
 
 
 def test_software_limits_apply_to_rpdo_targets(bench: Bench) -> None:
