@@ -21,6 +21,7 @@ import structlog
 from daemon.api import ApiServer, invalid_params
 from daemon.config import ConfigError, default_sim_config_path, load_config
 from daemon.logs import configure_logging
+from daemon.realtime import request_fifo
 from hal.sim.hub import CanHub
 from hal.registration import Registration
 from hal.sim.aurora import AuroraSim
@@ -63,6 +64,7 @@ class SimService:
         self.sim: Simulator | None = None
         self.aurora: AuroraSim | None = None
         self._registration: Registration | None = None
+        self.hub_realtime = False
 
     async def start(self) -> dict[str, Any]:
         await self.hub.start()
@@ -74,6 +76,9 @@ class SimService:
         self.api.register("sim.clear", self._clear)
         self.api.register("sim.info", self._info)
         await self.api.start()
+        # last, on the hub's (this) thread: the drive clock and the Aurora's threads started
+        # above keep normal scheduling (threads started from here later inherit it)
+        self.hub_realtime = request_fifo(self.config.sim.hub_realtime_priority, "sim-hub")
         return {"event": "sim.ready", "pid": os.getpid(),
                 "can_endpoint": {"host": "127.0.0.1", "port": self.hub.port, "channel": channel},
                 "control_socket": self.control_path, "tracker_port": tracker_port}
@@ -132,7 +137,8 @@ class SimService:
 
     async def _info(self, params: Any) -> dict[str, Any]:
         assert self.sim is not None
-        return {**self.sim.info(), "bus": self.hub.stats(self.config.bus.channel)}
+        return {**self.sim.info(), "bus": self.hub.stats(self.config.bus.channel),
+                "hub_realtime": self.hub_realtime}
 
 
 async def _watch_parent(parent: int, grace_s: float, stop: asyncio.Event) -> None:

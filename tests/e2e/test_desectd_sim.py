@@ -315,6 +315,32 @@ def test_the_tracker_bench_accounts_for_every_frame_the_device_produced(daemon_s
     assert isinstance(status["realtime"], bool)
 
 
+def test_the_realtime_threads_get_fifo_wherever_this_machine_allows_it(daemon_sim) -> None:
+    """The simulator's hub, the daemon's tracker and stop threads (sim.toml: 60, 70, 80):
+    granted exactly when a thread here may have SCHED_FIFO at that priority."""
+    import os
+    import threading
+
+    def may_have_fifo(priority: int) -> bool:
+        out: list[bool] = []
+
+        def probe() -> None:                          # a thread of its own: policy is per thread
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+                out.append(True)
+            except OSError:
+                out.append(False)
+        t = threading.Thread(target=probe)
+        t.start()
+        t.join(10)
+        return out[0]
+
+    s = daemon_sim.call("status")
+    assert daemon_sim.call("sim.info")["hub_realtime"] is may_have_fifo(60)
+    assert s["tracker"]["realtime"] is may_have_fifo(70)
+    assert s["safety"]["estop"]["realtime"] is may_have_fifo(80)
+
+
 def test_the_daemon_reads_the_simulated_aurora_in_the_task_frame(daemon_sim) -> None:
     import numpy as np
     s = _tracker(daemon_sim, lambda s: s["tracker"]["valid"])
