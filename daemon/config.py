@@ -44,6 +44,9 @@ class BusConfig:
     host: str = _spec("127.0.0.1", doc="socketcand only")
     port: int = _spec(29536, lo=0, hi=65535, doc="socketcand only; 0 = given by the simulator")
     cycle_hz: float = _spec(250.0, lo=10.0, hi=1000.0)
+    cycle_realtime_priority: int = _spec(0, lo=0, hi=99, doc="SCHED_FIFO priority of the cycle "
+                                         "thread (needs LimitRTPRIO or CAP_SYS_NICE; refused: "
+                                         "logged, normal priority); 0 = normal scheduling")
     sync_source: Literal["auto", "cycle", "kernel", "external"] = _spec(
         "auto", doc="who sends SYNC: the cycle thread, the kernel's broadcast manager "
                     "(SocketCAN), or another master; auto = kernel on socketcan, else cycle")

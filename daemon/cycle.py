@@ -93,6 +93,7 @@ class CycleThread:
         self._body = body
         self._name = name
         self._rt_priority = realtime_priority
+        self.realtime = False          # granted SCHED_FIFO (set by the thread itself)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._periods: deque[float] = deque(maxlen=STATS_WINDOW)
@@ -137,7 +138,7 @@ class CycleThread:
             ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0)
         except (OSError, AttributeError):
             log.info("cycle.timerslack_unavailable")
-        request_fifo(self._rt_priority, "cycle")
+        self.realtime = request_fifo(self._rt_priority, "cycle")
 
     def _run(self) -> None:
         self._try_realtime()

@@ -102,13 +102,15 @@ def make_cycle(config: Config, network: canopen.Network, robot: Robot) -> CycleT
     external: another SYNC master on the bus clocks the thread the same way.
     """
     source = config.sync_source
+    priority = config.bus.cycle_realtime_priority
     if source == "cycle":
-        return CycleThread(config.cycle_period_s, robot.cycle)
+        return CycleThread(config.cycle_period_s, robot.cycle, realtime_priority=priority)
     clock = BusSyncClock(hook=robot.arm_rx)
     network.subscribe(0x80, clock.on_sync)
     if source == "kernel":
         network.sync.start(config.cycle_period_s)
-    return CycleThread(config.cycle_period_s, robot.cycle, clock=clock)
+    return CycleThread(config.cycle_period_s, robot.cycle, realtime_priority=priority,
+                       clock=clock)
 
 
 class Daemon:
@@ -518,7 +520,8 @@ class Daemon:
                      "period_p50_us": round(stats.period_p50_us, 1),
                      "period_p99_us": round(stats.period_p99_us, 1),
                      "period_max_us": round(stats.period_max_us, 1),
-                     "body_p99_us": round(stats.body_p99_us, 1)},
+                     "body_p99_us": round(stats.body_p99_us, 1),
+                     "realtime": self.cycle.realtime},
             "telemetry": {"recording": self.recorder and str(self.recorder.path),
                           "live_url": self.live and self.live.url,
                           **(self.recorder.status() if self.recorder else {})},
