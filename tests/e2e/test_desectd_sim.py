@@ -316,7 +316,7 @@ def test_the_tracker_bench_accounts_for_every_frame_the_device_produced(daemon_s
 
 
 def test_the_realtime_threads_get_fifo_wherever_this_machine_allows_it(daemon_sim) -> None:
-    """The simulator's hub, the daemon's tracker, cycle and stop threads (sim.toml: 60, 70,
+    """The simulator's hub, the daemon's tracker, cycle and stop threads (sim.toml: 78, 70,
     75, 80): granted exactly when a thread here may have SCHED_FIFO at that priority."""
     import os
     import threading
@@ -336,7 +336,7 @@ def test_the_realtime_threads_get_fifo_wherever_this_machine_allows_it(daemon_si
         return out[0]
 
     s = daemon_sim.call("status")
-    assert daemon_sim.call("sim.info")["hub_realtime"] is may_have_fifo(60)
+    assert daemon_sim.call("sim.info")["hub_realtime"] is may_have_fifo(78)
     assert s["tracker"]["realtime"] is may_have_fifo(70)
     assert s["loop"]["realtime"] is may_have_fifo(75)
     assert s["safety"]["estop"]["realtime"] is may_have_fifo(80)
