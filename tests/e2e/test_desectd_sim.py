@@ -318,19 +318,13 @@ def test_the_tracker_bench_accounts_for_every_frame_the_device_produced(daemon_s
 def test_the_realtime_threads_get_fifo_wherever_this_machine_allows_it(daemon_sim) -> None:
     """The simulator's hub, the daemon's tracker, cycle and stop threads (sim.toml: 78, 70,
     75, 80): granted exactly when a thread here may have SCHED_FIFO at that priority."""
-    import os
     import threading
 
-    def may_have_fifo(priority: int) -> bool:
-        out: list[bool] = []
+    from daemon.realtime import request_fifo
 
-        def probe() -> None:                          # a thread of its own: policy is per thread
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-                out.append(True)
-            except OSError:
-                out.append(False)
-        t = threading.Thread(target=probe)
+    def may_have_fifo(priority: int) -> bool:
+        out: list[bool] = []                          # a thread of its own: policy is per thread
+        t = threading.Thread(target=lambda: out.append(request_fifo(priority, "probe")))
         t.start()
         t.join(10)
         return out[0]

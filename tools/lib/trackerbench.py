@@ -87,7 +87,7 @@ def run_daemon_tracker_bench(client: ApiClient, seconds: float) -> dict[str, flo
             "daemon_tracker_frames_lost": counts.get("missed_frames", 0),
             "daemon_tracker_invalid_samples": invalid,
             "daemon_tracker_reconnects": counts.get("connections", 0),
-            "daemon_tracker_realtime": int(bool(last.get("realtime")))}
+            "daemon_tracker_realtime": int(last["realtime"])}
 
 
 def _tracker_status(client: ApiClient, need_frame: bool = False,
