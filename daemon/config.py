@@ -120,6 +120,9 @@ class EstopConfig:
     realtime_priority: int = _spec(0, lo=0, hi=99, doc="SCHED_FIFO priority of the UDP stop "
                                    "thread (needs LimitRTPRIO or CAP_SYS_NICE; refused: "
                                    "logged, normal priority); 0 = normal scheduling")
+    guard_process: bool = _spec(True, doc="STOP answered by a process of its own "
+                                "(safety/stopguard.py), out of the daemon's interpreter lock; "
+                                "needs a bus other processes can join (not virtual)")
 
 
 @dataclass(frozen=True)

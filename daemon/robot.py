@@ -15,6 +15,8 @@ import dataclasses
 import enum
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -30,10 +32,11 @@ from hal.axes import DriveAxis
 from hal.bus import corked
 from hal.cia402 import (SW_TARGET_REACHED, Cw, Goal, PpSetpoint, State, decode,
                         describe_statusword, likely_cause)
-from safety.estop import EstopLatch, StopPath
+from safety.estop import GUARD_STOP_REASON, SEND_LOCK_WAIT_S, EstopLatch, StopPath
 from safety.limits import FAULT_AFTER as LIMIT_FAULT_AFTER
 from safety.limits import AxisLimiter
 from safety.liveness import Liveness
+from safety.stopguard import GuardShared
 from safety.workspace import KINEMATIC_AXES, BendingLimit
 
 log = structlog.get_logger(__name__)
@@ -194,6 +197,8 @@ class Robot:
         self._stop_cw = Cw.QUICK_STOP if estop_cfg.reaction == "quick_stop" else Cw.DISABLE_VOLTAGE
         self.send_lock = threading.Lock()       # one writer of the RPDOs at a time
         self.stop_path = StopPath(self.latch, self._send_stop_all, self.send_lock)
+        self.stop_overtaken_cycles = 0            # cycles whose frames a stop overtook
+        self._guard: GuardShared | None = None
         self.produces_sync = produces_sync      # False: the SYNC comes from the kernel/bus
         self.network = network
         self.axes = [AxisRuntime(d, d.cfg) for d in drives]
@@ -485,15 +490,12 @@ class Robot:
                 self._advance_state(now)
                 dt = 1.0 / self.config.bus.cycle_hz
                 self._apply_stream(now)
-                with self.send_lock:                 # the latch is read under the send lock:
-                    goal = self._axis_goal()         # a stop cannot slip in between
-                    for axis in self.axes:
-                        self._command_axis(axis, goal, dt)
-                    self._check_bending()
-                    with corked(self.network.bus):   # one write on a TCP bus (the simulator)
-                        for axis in self.axes:
-                            axis.drive.send(axis.last_cw, axis.target)
-                        self._send_heartbeat_when_due(tick.started)
+                trips = self.latch.trips
+                goal = self._axis_goal()
+                for axis in self.axes:
+                    self._command_axis(axis, goal, dt)
+                self._check_bending()
+                self._send_unless_stopped_since(trips, tick.started)
             if self._record is not None:
                 ax = self.axes
                 self._record(tick.index, self.state.value, [a.drive.statusword for a in ax],
@@ -511,6 +513,52 @@ class Robot:
         self._bus_error_since = None
         if now - self._last_rx_time < 1.0 and tick.overrun_streak < 3:
             self._on_healthy_cycle()        # feeds the systemd watchdog
+
+    def _send_unless_stopped_since(self, trips: int, started: float) -> None:
+        """Send this cycle's RPDOs, unless a stop tripped the latch after they were computed
+        from it: its quick stops are then (or will be) on the bus, and these must not follow
+        them. Only the send holds the send lock, so a stop waits one write at most; with a
+        stop guard the cycle also holds the guard's lock and reads its stop count under it."""
+        with self.send_lock, self._guard_locked():
+            if self.latch.trips != trips:
+                self.stop_overtaken_cycles += 1
+                return
+            with corked(self.network.bus):           # one write on a TCP bus (the simulator)
+                for axis in self.axes:
+                    axis.drive.send(axis.last_cw, axis.target)
+                self._send_heartbeat_when_due(started)
+            if self._guard is not None:
+                self._guard.write_targets(self._raw_targets())
+
+    @contextmanager
+    def _guard_locked(self) -> Iterator[None]:
+        """The stop guard's lock, and its stops latched; a guard stuck holding the lock
+        (mid-stop) latches too."""
+        guard = self._guard
+        if guard is None:
+            yield
+            return
+        got = guard.lock(SEND_LOCK_WAIT_S)
+        try:
+            if not got:
+                self.latch.trip("the stop guard held the send lock too long")
+            self.latch.trip_for_guard(guard.stops(), GUARD_STOP_REASON)
+            yield
+        finally:
+            if got:
+                guard.unlock()
+
+    def attach_guard(self, shared: GuardShared) -> None:
+        """From now on the cycle sends in step with the stop guard (safety/stopguard.py)."""
+        shared.write_targets(self._raw_targets())
+        self._guard = shared
+
+    @property
+    def stop_controlword(self) -> int:
+        return int(self._stop_cw)
+
+    def _raw_targets(self) -> list[int]:
+        return [a.target + a.drive.zero_offset for a in self.axes]
 
     def _send_heartbeat_when_due(self, now: float) -> None:
         """Our own heartbeat, by the clock: a late cycle skips cycle numbers, and a count of

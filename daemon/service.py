@@ -46,10 +46,12 @@ from daemon.tracker import Tracker
 from safety.redundancy import Redundancy
 from hal.registration import Registration
 from hal.axes import DriveAxis, bring_up
-from hal.bus import open_bus
+from hal.bus import bus_kwargs, open_bus
 from hal.emcy import describe_emcy
 from safety.blackbox import BlackBox
 from safety.estop import PendantListener
+from safety.guardlink import GuardLink
+from safety.stopguard import GuardShared, GuardSpec
 from safety.pendant import CounterStore, Verifier, load_key
 from safety.workspace import BendingLimit, Dome
 
@@ -182,6 +184,8 @@ class Daemon:
                            recorder=self._record_cycle)
         self.cycle = make_cycle(self.config, self.network, self.robot)
         self.pendant = make_pendant(self.config, self.robot)
+        if self.config.safety.estop.guard_process:
+            await self._start_stop_guard(port)
         self.pendant.start()
         self.tracker = self._make_tracker()
         self._register_liveness()
@@ -218,6 +222,27 @@ class Daemon:
             task.cancel()
         await self.shutdown()
         return self._exit_code
+
+    async def _start_stop_guard(self, sim_port: int | None) -> None:
+        """The pendant's STOP answered out of this process's interpreter lock
+        (safety/stopguard.py); the cycle sends in step with it from now on."""
+        assert self.robot is not None and self.pendant is not None
+        if self.config.bus.interface == "virtual":
+            raise RuntimeError("safety.estop.guard_process needs a bus other processes can "
+                               "join; a virtual bus is in-process only")
+        shared = GuardShared.create(Path(self.api.path).parent, len(self.robot.axes))
+        spec = GuardSpec(bus=bus_kwargs(self.config.bus, sim_port),
+                         cob_ids=[a.drive.rpdo1_cob for a in self.robot.axes],
+                         controlword=self.robot.stop_controlword,
+                         sync=self.robot.produces_sync, shared=str(shared.path),
+                         realtime_priority=self.config.safety.estop.realtime_priority)
+        try:
+            link = await asyncio.to_thread(GuardLink.spawn, spec, self.pendant.socket, shared)
+        except RuntimeError:
+            shared.close(remove=True)
+            raise
+        self.pendant.attach_guard(link)
+        self.robot.attach_guard(shared)
 
     async def _start_telemetry(self) -> None:
         assert self.calibration is not None
@@ -554,6 +579,8 @@ class Daemon:
                 "reason": latch.reason if latch.tripped else None,
                 "last_stop_us": None if last is None else round(last * 1e6, 1),
                 "last_stop_at_s": at,
+                "last_stop_by": path.last_stop_by,
+                "overtaken_cycles": self.robot.stop_overtaken_cycles,
                 **self.pendant.status()}
 
     async def _api_status(self, params: Any) -> dict[str, Any]:

@@ -255,7 +255,7 @@ class DriveAxis:
             self._retrying(pdos.save)
         self._verify_pdos(report)
         self._sw_var, self._pos_var = tpdo[1].map[0], tpdo[1].map[1]
-        self._rpdo1_cob = rpdo[1].cob_id
+        self.rpdo1_cob = rpdo[1].cob_id
         tpdo[1].add_callback(self._tpdo)
 
     def _verify_pdos(self, report: BringUpReport) -> None:
@@ -277,7 +277,7 @@ class DriveAxis:
         """RPDO1 for the next SYNC: controlword (U16) + target (I32), the mapping that
         bring-up wrote and read back. Packed directly: this runs 7 times a cycle and on
         the e-stop path, where canopen's per-variable encoding costs ~30 us a frame."""
-        self._network.send_message(self._rpdo1_cob,
+        self._network.send_message(self.rpdo1_cob,
                                    _RPDO1.pack(controlword, target + self.zero_offset))
 
     def read_fault_info(self) -> dict[str, int]:

@@ -20,11 +20,13 @@ from typing import Any
 import structlog
 
 from daemon.realtime import request_fifo
+from safety.guardlink import GuardGone, GuardLink
 from safety.pendant import CounterStore, Kind, Verifier
 
 log = structlog.get_logger(__name__)
 
 SEND_LOCK_WAIT_S = 0.002   # the stop path waits this long for a cycle mid-send, then goes on
+GUARD_STOP_REASON = "pendant STOP (stop guard)"
 
 
 class EstopLatch:
@@ -38,6 +40,8 @@ class EstopLatch:
         self.reason = "latched at boot"
         self.trips = 0
         self.tripped_at = time.monotonic()
+        self.guard_stops = 0                 # the stop guard's stops latched so far
+        self._guard_lock = threading.Lock()
 
     @property
     def tripped(self) -> bool:
@@ -49,6 +53,16 @@ class EstopLatch:
         self.trips += 1
         self.tripped_at = time.monotonic()
         self._tripped.set()
+
+    def trip_for_guard(self, number: int, reason: str) -> bool:
+        """The stop guard's stop ``number``, latched once by whichever of the cycle (the
+        shared count) and the listener (the forwarded STOP) sees it first."""
+        with self._guard_lock:
+            if number <= self.guard_stops:
+                return False
+            self.guard_stops = number
+            self.trip(reason)
+            return True
 
     def arm(self) -> None:
         if self._tripped.is_set():
@@ -72,6 +86,7 @@ class StopPath:
         self._send_stop = send_stop
         self._send_lock = send_lock
         self.last_stop_s: float | None = None     # duration of the last direct stop
+        self.last_stop_by: str | None = None      # "daemon" or "stop guard"
         #: time.monotonic() when it began: system-wide, so a bench in another process can
         #: split its latency into the way to this thread, this, and the way to the bus
         self.last_stop_at: float | None = None
@@ -79,6 +94,17 @@ class StopPath:
     def stop(self, reason: str) -> None:
         t0 = time.monotonic()
         self.latch.trip(reason)
+        self._send()
+        self._record(t0, time.monotonic() - t0, "daemon", reason)
+
+    def after_guard(self, number: int, began: float, took: float) -> None:
+        """A STOP the stop guard has sent already: latch (unless the cycle did), then the
+        daemon's own copy of the quick stops; the times recorded are the guard's."""
+        self.latch.trip_for_guard(number, GUARD_STOP_REASON)
+        self._send()
+        self._record(began, took, "stop guard", GUARD_STOP_REASON)
+
+    def _send(self) -> None:
         got = self._send_lock.acquire(timeout=SEND_LOCK_WAIT_S)
         try:
             self._send_stop()
@@ -87,9 +113,12 @@ class StopPath:
         finally:
             if got:
                 self._send_lock.release()
-        self.last_stop_s = time.monotonic() - t0
-        self.last_stop_at = t0                    # second: a reader that sees it sees both
-        log.warning("estop.stop", reason=reason, stop_us=round(self.last_stop_s * 1e6, 1))
+
+    def _record(self, began: float, took: float, by: str, reason: str) -> None:
+        self.last_stop_s = took
+        self.last_stop_by = by
+        self.last_stop_at = began                 # last: a reader that sees it sees the rest
+        log.warning("estop.stop", reason=reason, by=by, stop_us=round(took * 1e6, 1))
 
 
 class PendantListener:
@@ -114,6 +143,8 @@ class PendantListener:
         self.last_beat: float | None = None
         self._beat_lost = False
         self.realtime = False                    # runs under SCHED_FIFO (status)
+        self.guard: GuardLink | None = None      # the stop guard, if one was started
+        self.guard_lost = False                  # it died: this thread reads the socket
 
     def _poll_interval(self) -> float:
         return max(0.005, min(0.05, self._hb_timeout / 4)) if self._hb_timeout > 0 else 0.5
@@ -125,31 +156,63 @@ class PendantListener:
     def close(self) -> None:
         self._closing.set()
         self._thread.join(2.0)
+        if self.guard is not None:
+            self.guard.close()
         self._sock.close()
+
+    @property
+    def socket(self) -> socket.socket:
+        """The bound pendant socket (handed to the stop guard)."""
+        return self._sock
+
+    def attach_guard(self, guard: GuardLink) -> None:
+        """Before :meth:`start`: the guard reads the socket; this thread reads the guard."""
+        self.guard = guard
 
     def _run(self) -> None:
         self.realtime = request_fifo(self._realtime_priority, "estop-udp")
         started = time.monotonic()
         while not self._closing.is_set():
             try:
-                data, _addr = self._sock.recvfrom(2048)
-            except TimeoutError:
-                data = None
+                received = self._receive()
             except OSError:
                 if self._closing.is_set():
                     return
                 raise
-            if data is not None:
-                self._handle(data)
+            if received is not None:
+                self._handle(*received)
             self._check_heartbeat(started)
             with self.changed:
                 self.changed.notify_all()
 
-    def _handle(self, data: bytes) -> None:
+    def _receive(self) -> tuple[bytes, tuple[int, float, float] | None] | None:
+        """The next datagram (and the guard's record when it stopped for it), or None."""
+        if self.guard is None or self.guard_lost:
+            try:
+                return self._sock.recvfrom(2048)[0], None
+            except TimeoutError:
+                return None
+        try:
+            message = self.guard.receive(self._poll_interval())
+        except GuardGone as exc:
+            self._guard_lost(str(exc))
+            return None
+        return None if message is None else (message.datagram, message.stop)
+
+    def _guard_lost(self, why: str) -> None:
+        """The guard died: latch, and read the pendant's socket from this thread again."""
+        self.guard_lost = True
+        log.error("estop.guard_lost", reason=why)
+        self._stop_path.stop("the stop guard died: the daemon reads the pendant itself")
+
+    def _handle(self, data: bytes, guard_stop: tuple[int, float, float] | None = None) -> None:
         verdict = self._verifier.check(data)
         if verdict.kind is Kind.STOP:
             self.stats["stop"] += 1
-            self._stop_path.stop("pendant STOP")
+            if guard_stop is None:
+                self._stop_path.stop("pendant STOP")
+            else:
+                self._stop_path.after_guard(*guard_stop)
             return
         if verdict.kind is Kind.REJECTED:
             assert verdict.reason is not None
@@ -186,4 +249,7 @@ class PendantListener:
                 "arms": self.stats["arm"], "heartbeat_lost": self.stats["heartbeat_lost"],
                 "rejected": rejected, "rejected_total": sum(rejected.values()),
                 "heartbeat_age_ms": None if age is None else round(age, 1),
-                "last_counter": self._verifier.last_counter, "realtime": self.realtime}
+                "last_counter": self._verifier.last_counter, "realtime": self.realtime,
+                "guard": None if self.guard is None else {
+                    "pid": self.guard.proc.pid, "alive": self.guard.alive,
+                    "lost": self.guard_lost}}

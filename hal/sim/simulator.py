@@ -265,5 +265,6 @@ class Simulator:
                 "twin_params_hash": self.twin.params_hash(),
                 "drives": {nid: {"position": d.motor.position, "velocity": d.motor.velocity,
                                  "state": d.state.value, "nmt": d.nmt_state,
+                                 "controlword": d.controlword,
                                  "error_code": d.error_code} for nid, d in self.drives.items()},
             }

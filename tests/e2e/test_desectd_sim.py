@@ -274,6 +274,50 @@ def test_udp_stop_under_an_api_flood_and_no_replay_after_restart(workdir) -> Non
         assert d.stop() == 0
 
 
+def _estop_until(d, predicate, tries: int = 2000) -> dict:
+    for _ in range(tries):                            # each status is a round trip
+        est = d.call("status")["safety"]["estop"]
+        if predicate(est):
+            return est
+    raise AssertionError(est)
+
+
+def test_the_stop_guard_answers_stop_and_its_death_latches_and_hands_back_the_pendant(
+        daemon_sim) -> None:
+    import os
+    import signal
+
+    from safety.estop import GUARD_STOP_REASON
+    from safety.pendant import PendantClient, load_key
+    from tests.e2e.conftest import KEY_FILE
+
+    est = daemon_sim.call("status")["safety"]["estop"]
+    guard = est["guard"]
+    assert guard["alive"] and not guard["lost"], guard
+    pendant = PendantClient("127.0.0.1", est["port"], load_key(KEY_FILE))
+    try:
+        arm(daemon_sim)
+        daemon_sim.call("reset")
+        daemon_sim.call("enable")
+        pendant.stop()
+        est = _estop_until(daemon_sim, lambda e: e["stops"] == 1)
+        assert est["last_stop_by"] == "stop guard" and est["reason"] == GUARD_STOP_REASON
+        arm(daemon_sim)
+        daemon_sim.call("reset")
+        os.kill(guard["pid"], signal.SIGKILL)
+        est = _estop_until(daemon_sim, lambda e: e["guard"]["lost"])
+        assert est["latched"] and "stop guard died" in est["reason"]
+        assert daemon_sim.call("status")["state"] == "ESTOP"
+        arm(daemon_sim)                               # the daemon's own thread reads it now
+        daemon_sim.call("reset")
+        daemon_sim.call("enable")
+        pendant.stop()
+        est = _estop_until(daemon_sim, lambda e: e["stops"] == 2)
+        assert est["last_stop_by"] == "daemon" and est["reason"] == "pendant STOP"
+    finally:
+        pendant.close()
+
+
 def test_the_estop_bench_splits_every_stop_into_its_way_there_the_daemons_part_and_the_bus(
         daemon_sim) -> None:
     from safety.pendant import load_key
@@ -288,6 +332,9 @@ def test_the_estop_bench_splits_every_stop_into_its_way_there_the_daemons_part_a
     assert est["last_stop_at_s"] < time.monotonic() and est["last_stop_us"] > 0
     for part in ("to_daemon", "daemon"):              # parts of a whole, trial by trial
         assert out[f"estop_idle_{part}_max_us"] <= out["estop_idle_written_max_us"]
+    # the hub stamps the last quick stop before it writes it to the observer
+    assert 0 < out["estop_idle_to_bus_max_us"] <= out["estop_idle_max_us"]
+    assert out["estop_idle_by_guard"] == 1            # sim.toml: the stop guard made them
 
 
 def _tracker(d, predicate, tries: int = 3000):

@@ -3,15 +3,21 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from daemon.client import ApiClient
 from tests.e2e.conftest import ROOT, arm, sim_config, start_daemon
 
 
-def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
+def _moving_then_killed(workdir: str, kill_guard: bool) -> tuple[dict, float, Path]:
+    """A daemon jogging the translation slider on its own desect-sim, then SIGKILLed (and
+    its stop guard too when ``kill_guard``: systemd ends the whole unit so); returns the
+    drives once all are at rest, the seconds that took, and the daemon's config."""
     sim = subprocess.Popen([sys.executable, "-m", "hal.sim", "--control-socket",
                             f"{workdir}/sim.sock"], cwd=ROOT, stdout=subprocess.PIPE,
                            stderr=subprocess.DEVNULL, text=True)
@@ -27,6 +33,8 @@ def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
         cfg = sim_config(workdir, **{r"(?m)^port = 0 .*$": f"port = {port}",
                                      r'(?m)^port = "".*$': f'port = "{ready["tracker_port"]}"'})
         daemon = start_daemon(["--config", str(cfg)], workdir)
+        guard = daemon.call("status")["safety"]["estop"]["guard"]
+        assert guard["alive"], guard
         arm(daemon)
         daemon.call("reset")
         daemon.call("enable")
@@ -39,7 +47,11 @@ def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
                     moving = True
                     break
             assert moving, drive
+            if kill_guard:                               # frozen first: neither may see
+                os.kill(guard["pid"], signal.SIGSTOP)    # the other die and stop the drives
             daemon.proc.kill()                           # SIGKILL: no clean-up of any kind
+            if kill_guard:
+                os.kill(guard["pid"], signal.SIGKILL)
             killed_at = time.monotonic()
             daemon.proc.wait(10)
             stopped = None
@@ -50,17 +62,31 @@ def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
                     stopped = time.monotonic() - killed_at
                     break
             assert stopped is not None, info
-            final = info["6"]["position"]
-            assert final < 600000                         # the move did not run to its end
-            from daemon.config import load_config
-            consumer_s = load_config(cfg).bus.consumer_heartbeat_ms / 1000.0
-            assert stopped < consumer_s + 1.0, stopped    # heartbeat timeout + ramp, generous
-            assert info["6"]["error_code"] == 0x8130      # the drive saw the heartbeat loss
+            assert info["6"]["position"] < 600000        # the move did not run to its end
+            return info, stopped, cfg
     finally:
         if daemon is not None and daemon.proc.poll() is None:
             daemon.proc.kill()
         sim.terminate()
         sim.wait(10)
+
+
+def test_drives_stop_by_themselves_when_the_daemon_dies(workdir) -> None:
+    """The daemon and its stop guard killed together: the drives' heartbeat consumer."""
+    info, stopped, cfg = _moving_then_killed(workdir, kill_guard=True)
+    from daemon.config import load_config
+    consumer_s = load_config(cfg).bus.consumer_heartbeat_ms / 1000.0
+    assert stopped < consumer_s + 1.0, stopped        # heartbeat timeout + ramp, generous
+    assert info["6"]["error_code"] == 0x8130          # the drive saw the heartbeat loss
+
+
+def test_the_stop_guard_stops_the_drives_when_the_daemon_alone_dies(workdir) -> None:
+    """A crash of the daemon's process only: its guard sees the link end and quick-stops."""
+    info, _stopped, _cfg = _moving_then_killed(workdir, kill_guard=False)
+    assert all(d["controlword"] == 0x02 for d in info.values()), info   # the guard's
+    exits = [json.loads(line) for line in (Path(workdir) / "desectd.log").read_text()
+             .splitlines() if '"stopguard.exit"' in line]
+    assert [e["reason"] for e in exits] == ["daemon gone"]
 
 
 def test_daemon_exits_with_an_error_when_the_bus_goes_away(workdir) -> None:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
+import can
 import pytest
 
 from daemon.robot import RobotState
@@ -68,3 +70,78 @@ def test_after_stop_release_needs_arm_then_reset_then_enable(rig, tmp_path) -> N
     finally:
         pendant.close()
         listener.close()
+
+
+def test_a_stop_between_the_cycles_goal_and_its_send_drops_that_cycles_frames(rig) -> None:
+    """The cycle computes without the send lock (a stop never waits for its arithmetic), so
+    a stop can land after the cycle chose "enable" and before it sent: those frames must
+    not follow the quick stops."""
+    from hal.cia402 import Cw
+    robot = rig.robot
+    rig.enable()
+    sent: list[tuple[str, int]] = []                   # (thread, controlword), in bus order
+    for axis in robot.axes:
+        real_send = axis.drive.send
+
+        def recording(cw: int, target: int, real_send=real_send) -> None:
+            sent.append((threading.current_thread().name, cw & 0x8F))
+            real_send(cw, target)
+        axis.drive.send = recording
+    real_check, injected = robot._check_bending, threading.Event()
+
+    def stop_once_computed() -> None:                  # runs in the cycle, after the goal
+        real_check()
+        if not injected.is_set():
+            injected.set()
+            stopper = threading.Thread(target=robot.stop_path.stop, args=("test",),
+                                       name="stopper")
+            stopper.start()
+            stopper.join()
+    robot._check_bending = stop_once_computed
+    assert rig.wait_for(lambda: robot.state is RobotState.ESTOP)
+    first_stop = sent.index(("stopper", Cw.QUICK_STOP))
+    assert sent[first_stop:first_stop + len(robot.axes)] == \
+        [("stopper", Cw.QUICK_STOP)] * len(robot.axes)
+    assert all(cw != Cw.ENABLE_OPERATION for _, cw in sent[first_stop:]), sent[first_stop:]
+    assert robot.stop_overtaken_cycles == 1
+
+
+def test_a_stop_guard_stop_between_the_cycles_goal_and_its_send_drops_that_cycles_frames(
+        rig, tmp_path) -> None:
+    """The same with the stop guard's own stop (its code, in-process on the virtual bus):
+    the cycle sees the guard's count under the guard's lock, latches and drops its frames."""
+    from hal.cia402 import Cw
+    from safety.estop import GUARD_STOP_REASON
+    from safety.stopguard import CanSender, GuardShared, GuardSpec, guard_stop
+    robot = rig.robot
+    rig.enable()
+    shared = GuardShared.create(tmp_path, len(robot.axes))
+    robot.attach_guard(shared)
+    spec = GuardSpec(bus={}, cob_ids=[a.drive.rpdo1_cob for a in robot.axes],
+                     controlword=robot.stop_controlword, sync=True, shared=str(shared.path))
+    guard_side = GuardShared.open(shared.path, len(robot.axes))
+    sender = CanSender({"interface": "virtual", "channel": rig.config.bus.channel})
+    observer = can.Bus(interface="virtual", channel=rig.config.bus.channel)
+    real_check, injected = robot._check_bending, threading.Event()
+
+    def guard_stops_once_computed() -> None:
+        real_check()
+        if not injected.is_set():
+            injected.set()
+            guard_stop(guard_side, sender, spec)
+    try:
+        robot._check_bending = guard_stops_once_computed
+        assert rig.wait_for(lambda: robot.state is RobotState.ESTOP)
+        assert robot.latch.reason == GUARD_STOP_REASON and robot.stop_overtaken_cycles == 1
+        rpdos = {a.drive.rpdo1_cob for a in robot.axes}
+        cws = []
+        while (msg := observer.recv(0)) is not None:
+            if msg.arbitration_id in rpdos:
+                cws.append(msg.data[0] & 0x8F)
+        first_stop = cws.index(Cw.QUICK_STOP)
+        assert all(cw != Cw.ENABLE_OPERATION for cw in cws[first_stop:]), cws[first_stop:]
+    finally:
+        robot._check_bending = real_check
+        observer.shutdown()
+        sender.close()
+        guard_side.close()

@@ -3,28 +3,38 @@
 The observer is an independent python-can client of the simulator's hub, in this
 process; latency is measured on this process's monotonic clock from just before the
 ``sendto`` to the reception of the last of the axes' RPDOs carrying quick stop (0x02).
-Each trial is also split in three with the daemon's record of its stop
-(``status.safety.estop.last_stop_at_s``, ``last_stop_us``; CLOCK_MONOTONIC is one clock for
-every process): the way to the daemon's stop thread (the datagram, the thread's wake-up and
-its turn at the GIL), the daemon's stop itself (latch, RPDOs, SYNC written), and the way
-from there to the observer (the simulator's hub, which on the cart is the kernel's CAN
-stack, and this process's parsing).
+The observer is the instrument (on the cart, a bus analyser with its own clock): it runs
+under SCHED_FIFO above everything it measures, where allowed, so that it does not queue
+for a core behind the system under test.
+
+Each trial is also split with the daemon's record of its stop
+(``status.safety.estop.last_stop_at_s``, ``last_stop_us``: the stop guard's when it made
+the stop; CLOCK_MONOTONIC is one clock for every process): the way to the stop (the
+datagram, the wake-up), the stop itself (latch, RPDOs, SYNC written), and the way from
+there to the observer (the simulator's hub, which on the cart is the kernel's CAN stack,
+and this process's parsing). ``to_bus`` ends at the hub's own timestamp of the last quick
+stop (socketcand's frame time): when the simulated bus carried it to the drives.
 """
 
 from __future__ import annotations
 
+import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import can
 import numpy as np
 
 from daemon.client import ApiClient, ApiError
+from daemon.realtime import request_fifo
 from safety.pendant import PendantClient
 from tools.lib.daemonproc import release_pendant
 
 QUICK_STOP = 0x02
 LOAD_S = 0.3          # CPU-bound load per trial, started just before the STOP
+OBSERVER_PRIORITY = 90   # above the stop (80), the hub (78) and the cycle (75)
 
 
 def _observer(status: dict[str, Any]) -> can.BusABC:
@@ -43,8 +53,11 @@ def _drain(bus: can.BusABC) -> None:
         pass
 
 
-def _wait_quick_stops(bus: can.BusABC, nodes: set[int], timeout: float) -> float | None:
+def _wait_quick_stops(bus: can.BusABC, nodes: set[int], timeout: float
+                      ) -> tuple[float, float] | None:
+    """(monotonic time the last was received, the hub's wall-clock stamp of it)."""
     seen: set[int] = set()
+    stamped = 0.0
     deadline = time.monotonic() + timeout
     while seen != nodes:
         msg = bus.recv(max(0.0, deadline - time.monotonic()))
@@ -54,7 +67,18 @@ def _wait_quick_stops(bus: can.BusABC, nodes: set[int], timeout: float) -> float
         if node in nodes and len(msg.data) >= 2 and msg.data[0] & 0x8F == QUICK_STOP \
                 and msg.data[1] == 0:
             seen.add(node)
-    return time.monotonic()
+            stamped = max(stamped, msg.timestamp)
+    return time.monotonic(), stamped
+
+
+@contextmanager
+def _fifo(priority: int) -> Iterator[bool]:
+    """This thread under SCHED_FIFO while the bench runs, as it was afterwards."""
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield request_fifo(priority, "estop-observer")
+    finally:
+        os.sched_setscheduler(0, policy, param)
 
 
 def _enable(client: ApiClient, key: bytes | None, attempts: int = 5) -> None:
@@ -79,33 +103,43 @@ def run_estop_bench(client: ApiClient, key: bytes | None, trials: int, load: boo
     pendant = PendantClient("127.0.0.1", status["safety"]["estop"]["port"], key)
     latencies, misses = [], 0
     parts: dict[str, list[float]] = {"to_daemon": [], "daemon": [], "written": [],
-                                     "to_observer": []}
+                                     "to_observer": [], "to_bus": []}
     tag = "load" if load else "idle"
     try:
-        for _ in range(trials):
-            _enable(client, key)
-            if load:
-                client.call("sim.load", {"seconds": LOAD_S})
-            client.call("loop.reset_stats")          # a round trip: the load thread runs
-            _drain(bus)
-            t0 = time.monotonic()
-            pendant.stop()
-            t1 = _wait_quick_stops(bus, nodes, 1.0)
-            if t1 is None:
-                misses += 1
-            else:
-                latencies.append(t1 - t0)
-                _split(_record_of_stop_after(client, t0), t0, t1, parts)
-            if load:
-                time.sleep(LOAD_S)                   # the next trial starts unloaded
+        with _fifo(OBSERVER_PRIORITY) as realtime:
+            for _ in range(trials):
+                _enable(client, key)
+                if load:
+                    client.call("sim.load", {"seconds": LOAD_S})
+                client.call("loop.reset_stats")          # a round trip: the load thread runs
+                _drain(bus)
+                wall_offset = time.time() - time.monotonic()
+                t0 = time.monotonic()
+                pendant.stop()
+                seen = _wait_quick_stops(bus, nodes, 1.0)
+                if seen is None:
+                    misses += 1
+                else:
+                    t1, stamped = seen
+                    latencies.append(t1 - t0)
+                    parts["to_bus"].append(stamped - wall_offset - t0)
+                    _split(_record_of_stop_after(client, t0), t0, t1, parts)
+                if load:
+                    time.sleep(LOAD_S)                   # the next trial starts unloaded
     finally:
         pendant.close()
         bus.shutdown()
     out: dict[str, float] = {f"estop_{tag}_trials": trials, f"estop_{tag}_missed": misses,
+                             f"estop_{tag}_observer_realtime": int(realtime),
+                             f"estop_{tag}_by_guard": int(_last_stop_by(client) == "stop guard"),
                              **_percentiles(f"estop_{tag}", latencies)}
     for name, values in parts.items():
         out.update(_percentiles(f"estop_{tag}_{name}", values))
     return out
+
+
+def _last_stop_by(client: ApiClient) -> str | None:
+    return client.call("status")["safety"]["estop"]["last_stop_by"]
 
 
 def _record_of_stop_after(client: ApiClient, t0: float, tries: int = 100) -> dict[str, Any]:
