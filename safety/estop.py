@@ -22,6 +22,7 @@ import structlog
 from daemon.realtime import request_fifo
 from safety.guardlink import GuardGone, GuardLink
 from safety.pendant import CounterStore, Kind, Verifier
+from safety.stopguard import GuardStop
 
 log = structlog.get_logger(__name__)
 
@@ -97,12 +98,14 @@ class StopPath:
         self._send()
         self._record(t0, time.monotonic() - t0, "daemon", reason)
 
-    def after_guard(self, number: int, began: float, took: float) -> None:
-        """A STOP the stop guard has sent already: latch (unless the cycle did), then the
-        daemon's own copy of the quick stops; the times recorded are the guard's."""
-        self.latch.trip_for_guard(number, GUARD_STOP_REASON)
-        self._send()
-        self._record(began, took, "stop guard", GUARD_STOP_REASON)
+    def after_guard(self, stop: GuardStop) -> None:
+        """A STOP the stop guard has handled: latch (unless the cycle did); the daemon sends
+        the quick stops itself only if the guard's bus refused them. The times recorded are
+        the guard's: a second copy would only compete with the bus for a core."""
+        self.latch.trip_for_guard(stop.number, GUARD_STOP_REASON)
+        if not stop.sent:
+            self._send()
+        self._record(stop.began, stop.took, "stop guard", GUARD_STOP_REASON)
 
     def _send(self) -> None:
         got = self._send_lock.acquire(timeout=SEND_LOCK_WAIT_S)
@@ -185,7 +188,7 @@ class PendantListener:
             with self.changed:
                 self.changed.notify_all()
 
-    def _receive(self) -> tuple[bytes, tuple[int, float, float] | None] | None:
+    def _receive(self) -> tuple[bytes, GuardStop | None] | None:
         """The next datagram (and the guard's record when it stopped for it), or None."""
         if self.guard is None or self.guard_lost:
             try:
@@ -205,14 +208,14 @@ class PendantListener:
         log.error("estop.guard_lost", reason=why)
         self._stop_path.stop("the stop guard died: the daemon reads the pendant itself")
 
-    def _handle(self, data: bytes, guard_stop: tuple[int, float, float] | None = None) -> None:
+    def _handle(self, data: bytes, guard_stop: GuardStop | None = None) -> None:
         verdict = self._verifier.check(data)
         if verdict.kind is Kind.STOP:
             self.stats["stop"] += 1
             if guard_stop is None:
                 self._stop_path.stop("pendant STOP")
             else:
-                self._stop_path.after_guard(*guard_stop)
+                self._stop_path.after_guard(guard_stop)
             return
         if verdict.kind is Kind.REJECTED:
             assert verdict.reason is not None

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import structlog
 
 from safety.stopguard import (FORWARD, GOODBYE, READY, STOP_HEADER, STOPPED, GuardShared,
-                              GuardSpec)
+                              GuardSpec, GuardStop)
 
 log = structlog.get_logger(__name__)
 
@@ -26,8 +26,7 @@ class GuardGone(Exception):
 @dataclass(frozen=True)
 class GuardMessage:
     datagram: bytes
-    #: for a STOP the guard has sent: (its stop number, began monotonic s, took s)
-    stop: tuple[int, float, float] | None = None
+    stop: GuardStop | None = None        # for a STOP: what the guard did about it
 
 
 class GuardLink:
@@ -78,8 +77,8 @@ class GuardLink:
             raise GuardGone(f"exit {self.proc.poll()}")
         tag, body = message[:1], message[1:]
         if tag == STOPPED:
-            number, began, took = STOP_HEADER.unpack_from(body)
-            return GuardMessage(body[STOP_HEADER.size:], (number, began, took))
+            return GuardMessage(body[STOP_HEADER.size:],
+                                GuardStop(*STOP_HEADER.unpack_from(body)))
         if tag == FORWARD:
             return GuardMessage(body)
         raise GuardGone(f"the guard sent an unknown message {message[:8]!r}")

@@ -54,12 +54,22 @@ RPDO1 = struct.Struct("<Hi")            # controlword, target position (hal.axes
 
 # guard → daemon messages on the link (SOCK_SEQPACKET: one message per send)
 READY, FORWARD, STOPPED = b"R", b"D", b"S"
-STOP_HEADER = struct.Struct("<Qdd")     # the guard's stop number, began (monotonic), took (s)
+STOP_HEADER = struct.Struct("<Qdd?")    # GuardStop's fields
 # daemon → guard
 GOODBYE = b"B"
 DAEMON_GONE = "daemon gone"
 
 _COUNT = struct.Struct("<Q")
+
+
+@dataclass(frozen=True)
+class GuardStop:
+    """One stop the guard made, as it reports it to the daemon."""
+
+    number: int         # its count in the shared file
+    began: float        # time.monotonic() (one clock for every process)
+    took: float         # seconds to the frames written
+    sent: bool          # False: the bus refused them (the daemon sends its own)
 _TARGET = struct.Struct("<i")
 
 
@@ -213,9 +223,8 @@ def stop_frames(cob_ids: Sequence[int], controlword: int, targets: Sequence[int]
 
 
 def guard_stop(shared: GuardShared, sender: SocketcandSender | CanSender, spec: GuardSpec
-               ) -> tuple[int, float, float]:
-    """Count the stop and send it, in that order under the send lock; (number, began, took).
-    A bus that fails is reported by the caller; the daemon's copy still follows."""
+               ) -> GuardStop:
+    """Count the stop and send it, in that order under the send lock."""
     began = time.monotonic()
     got = shared.lock(SEND_LOCK_WAIT_S)
     try:
@@ -224,7 +233,7 @@ def guard_stop(shared: GuardShared, sender: SocketcandSender | CanSender, spec: 
     finally:
         if got:
             shared.unlock()
-    return number, began, time.monotonic() - began
+    return GuardStop(number, began, time.monotonic() - began, sent=True)
 
 
 class Guard:
@@ -263,16 +272,19 @@ class Guard:
         except BlockingIOError:                  # select said readable; nothing is lost
             return
         if data[:4] == STOP:
-            self._forward(STOPPED + STOP_HEADER.pack(*self._stop()) + data)
+            stop = self._stop()
+            self._forward(STOPPED + STOP_HEADER.pack(stop.number, stop.began, stop.took,
+                                                     stop.sent) + data)
         else:
             self._forward(FORWARD + data)
 
-    def _stop(self) -> tuple[int, float, float]:
+    def _stop(self) -> GuardStop:
+        began = time.monotonic()
         try:
             return guard_stop(self.shared, self.sender, self.spec)
         except (OSError, can.CanError) as exc:
             log.error("stopguard.send_failed", error=str(exc))
-            return self.shared.stops(), time.monotonic(), 0.0
+            return GuardStop(self.shared.stops(), began, time.monotonic() - began, sent=False)
 
     def _forward(self, message: bytes) -> None:
         try:

@@ -88,7 +88,7 @@ def test_stop_goes_to_the_bus_then_to_the_daemon(bench: Bench) -> None:
     _assert_quick_stops(bench.frames(len(NODES) + 1))
     message = bench.next_message()
     assert message.datagram == b"STOP and anything after it"
-    assert message.stop is not None and message.stop[0] == 1
+    assert message.stop is not None and message.stop.number == 1 and message.stop.sent
     assert bench.shared.stops() == 1
     assert bench.hub.forwarding_clients(CHANNEL) == 1      # the guard receives nothing
 

@@ -136,3 +136,19 @@ def test_counter_is_persisted_before_acting(rig, tmp_path: Path) -> None:
     counter = client.arm()
     assert wait_stat(listener, "arm", 1)
     assert CounterStore(tmp_path / "counter").load() == counter
+
+
+def test_a_stop_guard_stop_is_latched_once_and_copied_only_when_its_bus_refused() -> None:
+    from safety.estop import GUARD_STOP_REASON
+    from safety.stopguard import GuardStop
+    drives = Drives()
+    latch = EstopLatch(keyed=False)
+    latch.release()
+    path = StopPath(latch, drives.send_stop, threading.Lock())
+    path.after_guard(GuardStop(1, 12.5, 0.0002, sent=True))
+    assert latch.tripped and latch.reason == GUARD_STOP_REASON and drives.stops == 0
+    assert (path.last_stop_at, path.last_stop_s, path.last_stop_by) == (12.5, 0.0002, "stop guard")
+    assert not latch.trip_for_guard(1, "seen by the cycle too")       # once per guard stop
+    assert latch.trips == 1
+    path.after_guard(GuardStop(2, 13.0, 0.001, sent=False))            # its bus refused
+    assert drives.stops == 1 and latch.trips == 2

@@ -54,10 +54,11 @@ def _drain(bus: can.BusABC) -> None:
 
 
 def _wait_quick_stops(bus: can.BusABC, nodes: set[int], timeout: float
-                      ) -> tuple[float, float] | None:
-    """(monotonic time the last was received, the hub's wall-clock stamp of it)."""
+                      ) -> tuple[float, float, float] | None:
+    """(monotonic time the last was received, the hub's wall-clock stamps of the first and
+    the last: the hub stamps each frame as it parses it)."""
     seen: set[int] = set()
-    stamped = 0.0
+    first = last = 0.0
     deadline = time.monotonic() + timeout
     while seen != nodes:
         msg = bus.recv(max(0.0, deadline - time.monotonic()))
@@ -66,9 +67,11 @@ def _wait_quick_stops(bus: can.BusABC, nodes: set[int], timeout: float
         node = msg.arbitration_id - 0x200
         if node in nodes and len(msg.data) >= 2 and msg.data[0] & 0x8F == QUICK_STOP \
                 and msg.data[1] == 0:
+            if not seen:
+                first = msg.timestamp
             seen.add(node)
-            stamped = max(stamped, msg.timestamp)
-    return time.monotonic(), stamped
+            last = msg.timestamp
+    return time.monotonic(), first, last
 
 
 @contextmanager
@@ -103,7 +106,8 @@ def run_estop_bench(client: ApiClient, key: bytes | None, trials: int, load: boo
     pendant = PendantClient("127.0.0.1", status["safety"]["estop"]["port"], key)
     latencies, misses = [], 0
     parts: dict[str, list[float]] = {"to_daemon": [], "daemon": [], "written": [],
-                                     "to_observer": [], "to_bus": []}
+                                     "to_observer": [], "to_bus": [], "hub_wake": [],
+                                     "hub_parse": []}
     tag = "load" if load else "idle"
     try:
         with _fifo(OBSERVER_PRIORITY) as realtime:
@@ -120,10 +124,12 @@ def run_estop_bench(client: ApiClient, key: bytes | None, trials: int, load: boo
                 if seen is None:
                     misses += 1
                 else:
-                    t1, stamped = seen
+                    t1, first, last = seen
                     latencies.append(t1 - t0)
-                    parts["to_bus"].append(stamped - wall_offset - t0)
-                    _split(_record_of_stop_after(client, t0), t0, t1, parts)
+                    parts["to_bus"].append(last - wall_offset - t0)
+                    written = _split(_record_of_stop_after(client, t0), t0, t1, parts)
+                    parts["hub_wake"].append(first - wall_offset - t0 - written)
+                    parts["hub_parse"].append(last - first)
                 if load:
                     time.sleep(LOAD_S)                   # the next trial starts unloaded
     finally:
@@ -152,13 +158,15 @@ def _record_of_stop_after(client: ApiClient, t0: float, tries: int = 100) -> dic
     raise RuntimeError("the daemon never recorded the stop the bus showed")
 
 
-def _split(estop: dict[str, Any], t0: float, t1: float, parts: dict[str, list[float]]) -> None:
-    """One trial's three parts, from the daemon's record of the stop it made."""
+def _split(estop: dict[str, Any], t0: float, t1: float, parts: dict[str, list[float]]
+           ) -> float:
+    """One trial's parts from the daemon's record of the stop; returns ``written``."""
     began, took = estop["last_stop_at_s"], estop["last_stop_us"] * 1e-6
     parts["to_daemon"].append(began - t0)
     parts["daemon"].append(took)
     parts["written"].append(began + took - t0)
     parts["to_observer"].append(t1 - (began + took))
+    return began + took - t0
 
 
 def _percentiles(prefix: str, seconds: list[float]) -> dict[str, float]:
