@@ -253,8 +253,8 @@ class SimConfig:
                                      "empty = the bundled config/twin.toml")
     twin_rate_hz: float = _spec(100.0, lo=5.0, hi=1000.0, doc="how often the twin is stepped")
     hub_realtime_priority: int = _spec(0, lo=0, hi=99, doc="SCHED_FIFO priority of the "
-                                       "simulator's hub thread (the simulated bus, which also "
-                                       "runs the drives' frame handling); 0 = normal scheduling")
+                                       "simulated bus (its own process, hal/sim/hubprocess.py)"
+                                       "; 0 = normal scheduling")
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,6 @@
 """The daemon's link to the simulator in sim mode: start ``desect-sim``, forward ``sim.*``.
 
-Two implementations of one small interface: :class:`SimProcess` runs ``desect-sim`` as its
-own process and talks to its control socket; :class:`LocalSim` wraps an in-process
-:class:`~hal.sim.simulator.Simulator` for tests.
+:class:`SimProcess` runs ``desect-sim`` as its own process and talks to its control socket.
 """
 
 from __future__ import annotations
@@ -10,14 +8,14 @@ from __future__ import annotations
 import asyncio
 import itertools
 import json
-import os
 import subprocess
 import sys
 from typing import Any, Protocol
 
 import structlog
 
-from daemon.api import RpcError, invalid_params
+from daemon.api import RpcError
+from daemon.childproc import spawn_ready
 
 log = structlog.get_logger(__name__)
 
@@ -50,22 +48,9 @@ class SimProcess:
 
     @classmethod
     async def start(cls, config_path: str, timeout_s: float) -> SimProcess:
-        read_fd, write_fd = os.pipe()
         cmd = [sys.executable, "-m", "hal.sim", "--config", config_path,
-               "--ready-fd", str(write_fd), "--orphan-exit-s", str(ORPHAN_EXIT_S)]
-        # Its own session: a signal to the daemon's process group must not kill the drives'
-        # simulator before the daemon has stopped and disabled them.
-        proc = subprocess.Popen(cmd, pass_fds=(write_fd,), stdin=subprocess.DEVNULL,
-                                start_new_session=True)
-        os.close(write_fd)
-        try:
-            line = await asyncio.wait_for(asyncio.to_thread(_read_line, read_fd), timeout_s)
-        except (asyncio.TimeoutError, OSError):
-            proc.terminate()
-            raise RuntimeError(f"desect-sim gave no ready line within {timeout_s} s") from None
-        if not line:
-            raise RuntimeError(f"desect-sim exited with {proc.wait()} before it was ready")
-        ready = json.loads(line)
+               "--orphan-exit-s", str(ORPHAN_EXIT_S)]
+        proc, ready = await spawn_ready(cmd, "desect-sim", timeout_s)
         log.info("sim.process_ready", pid=proc.pid, **ready["can_endpoint"])
         return cls(proc, ready)
 
@@ -100,32 +85,3 @@ class SimProcess:
                 await asyncio.to_thread(self._proc.wait, 5.0)
             except subprocess.TimeoutExpired:
                 self._proc.kill()
-
-
-def _read_line(fd: int) -> str:
-    with os.fdopen(fd, "r") as f:
-        return f.readline()
-
-
-class LocalSim:
-    """An in-process simulator behind the same interface (tests)."""
-
-    def __init__(self, simulator: Any, endpoint: dict[str, Any]) -> None:
-        self._sim = simulator
-        self.endpoint = endpoint
-
-    async def fault(self, params: Any) -> dict[str, Any]:
-        try:
-            return self._sim.inject_request(params)
-        except ValueError as exc:
-            raise invalid_params(str(exc)) from None
-
-    async def clear(self) -> dict[str, Any]:
-        self._sim.clear()
-        return {"cleared": True}
-
-    async def info(self) -> dict[str, Any]:
-        return self._sim.info()
-
-    async def close(self) -> None:
-        return None

@@ -1,15 +1,15 @@
 """``desect-sim``: the simulator as its own process, so a daemon can use it like hardware.
 
-It runs the loopback socketcand hub, the simulated drives on it, and a JSON-RPC control
-socket (``sim.fault``, ``sim.clear``, ``sim.info``). When ready it writes one JSON line with
-its endpoints to stdout, or to the file descriptor given by ``--ready-fd``.
+It runs the loopback socketcand hub (in a process of its own, hal/sim/hubprocess.py), the
+simulated drives and Aurora, and a JSON-RPC control socket (``sim.fault``, ``sim.clear``,
+``sim.info``). When ready it writes one JSON line with its endpoints to stdout, or to the
+file descriptor given by ``--ready-fd``.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import signal
 import sys
@@ -19,13 +19,13 @@ from typing import Any
 import structlog
 
 from daemon.api import ApiServer, invalid_params
+from daemon.childproc import announce_ready
 from daemon.config import ConfigError, default_sim_config_path, load_config
 from daemon.logs import configure_logging
-from daemon.realtime import request_fifo
-from hal.sim.hub import CanHub
+from hal.sim.hubprocess import HubProcess
 from hal.registration import Registration
 from hal.sim.aurora import AuroraSim
-from hal.sim.simulator import HubTransport, Simulator
+from hal.sim.simulator import HubProcessTransport, Simulator
 
 TRACKER_FAULTS = ("tracker_unplug", "tracker_garbage")
 
@@ -48,12 +48,13 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 class SimService:
-    """Hub + drives + control socket, started and stopped together."""
+    """Bus (its own process) + drives + Aurora + control socket, started and stopped
+    together."""
 
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
         self.config = load_config(args.config)
-        self.hub = CanHub(port=args.port, bitrate=self.config.bus.bitrate)
+        self.hub: HubProcess | None = None
         # without a given socket: a folder of this run only, removed on stop (with the
         # Aurora's pty link), so runs do not pile up folders in /tmp
         self._run_dir = None if args.control_socket else tempfile.TemporaryDirectory(
@@ -64,21 +65,20 @@ class SimService:
         self.sim: Simulator | None = None
         self.aurora: AuroraSim | None = None
         self._registration: Registration | None = None
-        self.hub_realtime = False
 
     async def start(self) -> dict[str, Any]:
-        await self.hub.start()
+        self.hub = await HubProcess.start(
+            self.control_path + ".bus",
+            self.config.bus.bitrate, self.args.port, self.config.sim.hub_realtime_priority)
         channel = self.config.bus.channel
-        self.sim = Simulator(self.config, HubTransport(self.hub, channel, self.config.sim.seed))
+        self.sim = Simulator(self.config,
+                             HubProcessTransport(self.hub, channel, self.config.sim.seed))
         self.sim.start()
         tracker_port = self._start_aurora()
         self.api.register("sim.fault", self._fault)
         self.api.register("sim.clear", self._clear)
         self.api.register("sim.info", self._info)
         await self.api.start()
-        # last, on the hub's (this) thread: the drive clock and the Aurora's threads started
-        # above keep normal scheduling (threads started from here later inherit it)
-        self.hub_realtime = request_fifo(self.config.sim.hub_realtime_priority, "sim-hub")
         return {"event": "sim.ready", "pid": os.getpid(),
                 "can_endpoint": {"host": "127.0.0.1", "port": self.hub.port, "channel": channel},
                 "control_socket": self.control_path, "tracker_port": tracker_port}
@@ -107,7 +107,8 @@ class SimService:
             await asyncio.to_thread(self.aurora.stop)
         if self.sim is not None:
             await asyncio.to_thread(self.sim.stop)
-        await self.hub.stop()
+        if self.hub is not None:
+            await self.hub.stop()
         if self._run_dir is not None:
             self._run_dir.cleanup()
 
@@ -124,7 +125,7 @@ class SimService:
             self.sim.faults.append({"kind": kind})
             return {"kind": kind}
         try:
-            return self.sim.inject_request(params)
+            return await asyncio.to_thread(self.sim.inject_request, params)
         except ValueError as exc:
             raise invalid_params(str(exc)) from None
 
@@ -132,13 +133,14 @@ class SimService:
         assert self.sim is not None
         if self.aurora is not None and not self.aurora.plugged:
             self.aurora.replug()
-        self.sim.clear()
+        await asyncio.to_thread(self.sim.clear)
         return {"cleared": True}
 
     async def _info(self, params: Any) -> dict[str, Any]:
-        assert self.sim is not None
-        return {**self.sim.info(), "bus": self.hub.stats(self.config.bus.channel),
-                "hub_realtime": self.hub_realtime}
+        assert self.sim is not None and self.hub is not None
+        info = await asyncio.to_thread(self.sim.info)        # round trips to the bus process
+        bus = await asyncio.to_thread(self.hub.stats, self.config.bus.channel)
+        return {**info, "bus": bus, "hub_realtime": self.hub.realtime, "bus_pid": self.hub.pid}
 
 
 async def _watch_parent(parent: int, grace_s: float, stop: asyncio.Event) -> None:
@@ -156,14 +158,7 @@ async def _main(args: argparse.Namespace) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
-    ready = await service.start()
-    line = json.dumps(ready) + "\n"
-    if args.ready_fd is not None:
-        with os.fdopen(args.ready_fd, "w") as f:
-            f.write(line)
-    else:
-        sys.stdout.write(line)
-        sys.stdout.flush()
+    announce_ready(await service.start(), args.ready_fd)
     watcher = None
     if args.orphan_exit_s is not None:
         watcher = asyncio.create_task(_watch_parent(os.getppid(), args.orphan_exit_s, stop))
@@ -177,7 +172,7 @@ async def _main(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = _parse_args(argv)
     configure_logging("info")
-    sys.setswitchinterval(0.0005)    # the hub, the bus reader and the drive clock share the GIL
+    sys.setswitchinterval(0.0005)    # the bus reader and the drive clock share the GIL
     try:
         return asyncio.run(_main(args))
     except ConfigError as exc:

@@ -19,10 +19,8 @@ Semantics:
   reset right after connecting) still hears the answers.
   :meth:`CanHub.forwarding_clients` / :meth:`CanHub.wait_for_forwarding` tell
   when a client receives live.
-* A client's frames reach the other TCP clients before the in-process members
-  (:meth:`CanHub.attach`, the simulator's drives) act on them: on a wire every node
-  sees a frame at once, and the drives' work on a SYNC (seven TPDOs) must not delay
-  what an observer sees.
+* What one read of a client carries goes to each receiver in one write, as soon as it
+  is parsed: the seven TPDOs that answer a SYNC cost the reader one wake-up.
 * Bus load is accounted per channel with worst-case stuffed frame lengths over
   a sliding 1 s window.  ``frames_total`` counts every frame put on the bus,
   dropped ones included (a lost frame still occupied the wire).
@@ -39,6 +37,7 @@ import logging
 import math
 import numbers
 import random
+import re
 import socket
 import string
 import threading
@@ -56,6 +55,7 @@ _MAX_COMMAND_BYTES = 1024
 _MAX_HELD = 10_000
 _READ_CHUNK = 65536
 _STD_ID_MAX = 0x7FF
+_CANONICAL_SEND = re.compile(rb"send ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8}) ([0-8])((?: [0-9A-Fa-f]{2})*)")
 _EXT_ID_MAX = 0x1FFFFFFF
 
 
@@ -95,7 +95,6 @@ class _Channel:
 
     name: str
     clients: set[_Client] = field(default_factory=set)
-    ports: list[LocalPort] = field(default_factory=list)
     drop_probability: float = 0.0
     rng: random.Random = field(default_factory=random.Random)
     frames_total: int = 0
@@ -142,11 +141,7 @@ class CanHub:
         self._changed = threading.Condition(self._lock)
         self._thread: HubThread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._loop_thread_id: int | None = None
         self._unflushed: list[_Client] = []          # receivers with queued lines (loop only)
-        # while a client's read is processed: frames for in-process members, delivered after
-        # the TCP receivers' write (loop only)
-        self._local_pending: list[tuple[list[LocalPort], tuple[Any, ...]]] | None = None
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -162,7 +157,6 @@ class CanHub:
         )
         self._port = self._server.sockets[0].getsockname()[1]
         self._loop = asyncio.get_running_loop()
-        self._loop_thread_id = threading.get_ident()
         log.info("can hub listening on %s:%d at %d bit/s", self._host, self._port, self.bitrate)
 
     async def stop(self) -> None:
@@ -264,10 +258,6 @@ class CanHub:
             chan = self._channels[name] = _Channel(name=name)
         return chan
 
-    def _channel_locked(self, name: str) -> _Channel:
-        with self._lock:
-            return self._channel(name)
-
     def _forwarding_locked(self, channel: str) -> int:
         chan = self._channels.get(channel)
         return 0 if chan is None else sum(c.forwarding for c in chan.clients)
@@ -322,16 +312,9 @@ class CanHub:
             self._changed.notify_all()
 
     def _process_read(self, client: _Client, buf: bytearray) -> None:
-        """One read's commands: the TCP receivers get its frames in one write at once, then
-        the in-process members act on them (their answers go out on the next loop turn)."""
-        self._local_pending = []
-        try:
-            self._process_buffer(client, buf)
-        finally:
-            pending, self._local_pending = self._local_pending, None
+        """One read's commands; the receivers get its frames in one write at once."""
+        self._process_buffer(client, buf)
         self._flush_all()
-        for ports, frame in pending:
-            self._deliver_local(ports, *frame)
 
     def _process_buffer(self, client: _Client, buf: bytearray) -> None:
         """Execute every complete ``< ... >`` command in ``buf``; keep the rest.
@@ -366,6 +349,8 @@ class CanHub:
         self._queue(client, f"< error {text} >".encode("ascii"))
 
     def _execute(self, client: _Client, body: bytes) -> None:
+        if self._send_canonical(client, body):
+            return
         try:
             tokens = body.decode("ascii").split()
         except UnicodeDecodeError:
@@ -420,14 +405,28 @@ class CanHub:
         for line in held:
             self._queue(client, line)
 
+    def _send_canonical(self, client: _Client, body: bytes) -> bool:
+        """The frames python-can sends (3 or 8 id digits, 2 per byte), parsed at once; any
+        other form, and any doubt, goes to the full parser and its error replies."""
+        match = _CANONICAL_SEND.fullmatch(body.strip())
+        if match is None or client.channel is None:
+            return False
+        id_text, dlc, data_text = match.groups()
+        data = bytes.fromhex(data_text.decode("ascii"))
+        can_id, extended = int(id_text, 16), len(id_text) == 8
+        if len(data) != int(dlc) or can_id > (_EXT_ID_MAX if extended else _STD_ID_MAX):
+            return False
+        self._broadcast(client.channel, client, can_id, extended, data)
+        return True
+
     def _cmd_send(self, client: _Client, args: list[str]) -> None:
         if client.channel is None:
             raise _ProtocolError("no channel open")
         can_id, extended, data = _parse_send(args)
         self._broadcast(client.channel, client, can_id, extended, data)
 
-    def _broadcast(self, chan: _Channel, sender: _Client | LocalPort, can_id: int,
-                   extended: bool, data: bytes) -> None:
+    def _broadcast(self, chan: _Channel, sender: _Client, can_id: int, extended: bool,
+                   data: bytes) -> None:
         """Put one frame on the bus: account it, maybe lose it, hand it to every other member.
 
         Runs on the hub's loop thread only.
@@ -452,51 +451,15 @@ class CanHub:
             for c in chan.clients:
                 if c.rawmode and not c.forwarding and c is not sender and len(c.held) < _MAX_HELD:
                     c.held.append(line)
-            ports = [p for p in chan.ports if p is not sender]
         for receiver in receivers:
             self._queue(receiver, line)
-        if not ports:
-            return
-        if self._local_pending is not None:       # a TCP client's read: after its write
-            self._local_pending.append((ports, (can_id, extended, data, wall)))
-        else:
-            self._deliver_local(ports, can_id, extended, data, wall)
-
-    @staticmethod
-    def _deliver_local(ports: list[LocalPort], can_id: int, extended: bool, data: bytes,
-                       wall: float) -> None:
-        for port in ports:
-            try:
-                port.on_frame(can_id, extended, data, wall)
-            except Exception:                     # a member's bug must not stop the bus
-                log.exception("can hub local port on %s failed on frame 0x%X", port.channel,
-                              can_id)
-
-    def attach(self, channel: str, on_frame: FrameCallback) -> LocalPort:
-        """Join ``channel`` in-process: ``on_frame`` runs on the hub's loop thread.
-
-        The simulator's drives sit here, so a SYNC from the daemon reaches them with one
-        parse and their TPDOs go out without another TCP hop.
-        """
-        if self._loop is None:
-            raise RuntimeError("hub not started")
-        port = LocalPort(self, channel, on_frame)
-        with self._lock:
-            self._channel(channel).ports.append(port)
-        return port
-
-    def _detach(self, port: LocalPort) -> None:
-        with self._lock:
-            chan = self._channels.get(port.channel)
-            if chan is not None and port in chan.ports:
-                chan.ports.remove(port)
 
     def _queue(self, receiver: _Client, line: bytes) -> None:
         """Queue a frame or a reply without awaiting, so a slow reader never stalls the bus.
 
         What one loop turn queues goes out in one write, in order: the seven TPDOs that answer
         a SYNC then cost the reader one wake-up and one segment instead of seven. (A client's
-        read is written out as soon as it is parsed, before the drives act on it.)
+        read is written out as soon as it is parsed.)
         """
         if not self._unflushed:
             assert self._loop is not None
@@ -527,33 +490,6 @@ class CanHub:
             )
             self._remove(receiver)
             transport.abort()
-
-
-FrameCallback = Callable[[int, bool, bytes, float], None]   # (id, extended, data, time)
-
-
-class LocalPort:
-    """An in-process member of one hub channel (see :meth:`CanHub.attach`)."""
-
-    def __init__(self, hub: CanHub, channel: str, on_frame: FrameCallback) -> None:
-        self.hub = hub
-        self.channel = channel
-        self.on_frame = on_frame
-
-    def send(self, can_id: int, data: bytes, extended: bool = False) -> None:
-        """Put a frame on the bus; callable from any thread."""
-        loop = self.hub._loop
-        if loop is None or loop.is_closed():
-            raise ConnectionError("can hub is not running")
-        chan = self.hub._channel_locked(self.channel)
-        if threading.get_ident() == self.hub._loop_thread_id:
-            self.hub._broadcast(chan, self, can_id, extended, bytes(data))
-        else:
-            loop.call_soon_threadsafe(self.hub._broadcast, chan, self, can_id, extended,
-                                      bytes(data))
-
-    def close(self) -> None:
-        self.hub._detach(self)
 
 
 def _parse_send(args: list[str]) -> tuple[int, bool, bytes]:
@@ -640,7 +576,6 @@ class HubThread:
 
     async def _main(self) -> None:
         self._loop = asyncio.get_running_loop()
-        self._loop_thread_id = threading.get_ident()
         self._stop_event = asyncio.Event()
         try:
             await self.hub.start()

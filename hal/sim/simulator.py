@@ -1,7 +1,8 @@
 """The drive simulator: seven simulated drives on one CAN bus, a drive clock, fault injection.
 
 Used in two ways: in-process on python-can's ``virtual`` bus for tests, and inside the
-``desect-sim`` process on the socketcand hub, where separate processes share the bus.
+``desect-sim`` process as a client of the socketcand hub (a process of its own), where
+separate processes share the bus.
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ import structlog
 
 from daemon.config import AxisConfig, Config, twin_params_path
 from controllers.kinematics import KINEMATIC_AXES
-from hal.sim.hub import CanHub
+from hal.bus import CorkingSocketcandBus, corked
+from hal.sim.hub import LOOPBACK_HOST
+from hal.sim.hubprocess import HubProcess
 from hal.sim.twin import Twin, TwinParams
 from hal.sim.drive import EMCY_OVERCURRENT, SimDrive
 from hal.sim.motor import AxisMotor
@@ -91,47 +94,35 @@ class BusTransport:
         return self._bus.dropped if self._bus else 0
 
 
-class HubPortBus(can.BusABC):
-    """The drives' bus when they sit inside the hub's process: no TCP hop, no reader thread.
+class HubProcessTransport:
+    """The drives as a socketcand client of the simulated bus's own process
+    (hal/sim/hubprocess.py), like the daemon; frame loss is the hub's, for every receiver."""
 
-    Frames arrive on the hub's loop thread and go straight to canopen's dispatch.
-    """
-
-    def __init__(self, hub: CanHub, channel: str, network: canopen.Network) -> None:
-        self._network = network
-        self._port = hub.attach(channel, self._on_frame)
-        super().__init__(channel=channel)
-
-    def _on_frame(self, can_id: int, extended: bool, data: bytes, timestamp: float) -> None:
-        self._network.notify(can_id, bytearray(data), timestamp)
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._port.send(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        raise can.CanOperationError("frames are delivered by the hub, not read")
-
-    def shutdown(self) -> None:
-        super().shutdown()
-        self._port.close()
-
-
-class HubTransport:
-    """The drives attached to a :class:`CanHub` channel in the same process."""
-
-    def __init__(self, hub: CanHub, channel: str, seed: int = 0) -> None:
+    def __init__(self, hub: HubProcess, channel: str, seed: int = 0) -> None:
         self._hub = hub
         self._channel = channel
         self._seed = seed
 
     def connect(self, network: canopen.Network) -> None:
-        network.bus = HubPortBus(self._hub, self._channel, network)
+        network.bus = CorkingSocketcandBus(host=LOOPBACK_HOST, port=self._hub.port,
+                                           channel=self._channel, tcp_tune=True)
+        network.connect()
 
     def set_frame_loss(self, probability: float) -> None:
         self._hub.set_drop_probability(self._channel, probability, seed=self._seed)
 
     def frames_dropped(self) -> int:
         return int(self._hub.stats(self._channel)["frames_dropped"])
+
+
+class _AnswersInOneWrite(canopen.Network):
+    """What the drives send while they handle one frame leaves in one write where the bus
+    can (hal.bus.corked): the seven TPDOs that answer a SYNC wake the hub and the daemon
+    once, not seven times."""
+
+    def notify(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        with corked(self.bus):
+            super().notify(can_id, data, timestamp)
 
 
 class Simulator:
@@ -144,7 +135,7 @@ class Simulator:
         self._transport = transport
         self._tick_period = 1.0 / tick_hz
         self.lock = threading.RLock()
-        self.network = canopen.Network()
+        self.network = _AnswersInOneWrite()
         self.network.NOTIFIER_SHUTDOWN_TIMEOUT = 0.2
         self.network.NOTIFIER_CYCLE = 0.1      # stop() then takes 0.1 s, not 1 s
         self.drives: dict[int, SimDrive] = {}
@@ -256,10 +247,11 @@ class Simulator:
         log.info("sim.faults_cleared")
 
     def info(self) -> dict[str, Any]:
+        dropped = self._transport.frames_dropped()     # may ask another process: unlocked
         with self.lock:
             return {
                 "faults": list(self.faults),
-                "frames_dropped": self._transport.frames_dropped(),
+                "frames_dropped": dropped,
                 "true_tip_pose": None if self.true_tip is None else {
                     "position": self.true_tip[0], "quaternion": self.true_tip[1]},
                 "twin_params_hash": self.twin.params_hash(),

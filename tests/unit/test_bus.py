@@ -90,29 +90,33 @@ def test_corked_is_a_no_op_on_other_buses() -> None:
         listener.shutdown()
 
 
-def test_frames_one_hub_turn_sends_reach_a_client_in_one_write(hub: CanHub) -> None:
-    """The seven TPDOs that answer a SYNC: one write, so the reader wakes once for them."""
-    sock = socket.create_connection(("127.0.0.1", hub.port), timeout=WAIT_S)
+def test_frames_one_read_of_a_client_brings_reach_a_receiver_in_one_write(hub: CanHub) -> None:
+    """The seven TPDOs that answer a SYNC, sent in one write: one write to each receiver, in
+    order, so the reader wakes once for them."""
+    receiver = socket.create_connection(("127.0.0.1", hub.port), timeout=WAIT_S)
+    sender = socket.create_connection(("127.0.0.1", hub.port), timeout=WAIT_S)
     try:
-        assert sock.recv(64) == b"< hi >"
-        for command in (b"< open x >", b"< rawmode >"):
-            sock.sendall(command)
+        for sock, rawmode in ((receiver, True), (sender, False)):
+            assert sock.recv(64) == b"< hi >"
+            sock.sendall(b"< open x >")
             assert sock.recv(64) == b"< ok >"
+            if rawmode:
+                sock.sendall(b"< rawmode >")
+                assert sock.recv(64) == b"< ok >"
         assert hub.wait_for_forwarding("x", 1, WAIT_S)
-        (client,) = hub._clients
+        (client,) = [c for c in hub._clients if c.forwarding]
         writes: list[bytes] = []
         write = client.writer.write
         client.writer.write = lambda data: (writes.append(data), write(data))  # type: ignore
-        port = hub.attach("x", lambda *frame: None)
-        hub_loop = hub._loop
-        assert hub_loop is not None
-        hub_loop.call_soon_threadsafe(lambda: [port.send(0x181 + k, bytes([k])) for k in range(7)])
+        sender.sendall(b"".join(f"< send {0x181 + k:03X} 1 {k:02X} >".encode()
+                                for k in range(7)))
         data = b""
         while data.count(b">") < 7:
-            data += sock.recv(65536)
+            data += receiver.recv(65536)
         assert len(writes) == 1 and writes[0] == data
         assert data.count(b"< frame 18") == 7, data
         assert [data.find(f"< frame 18{k + 1} ".encode()) for k in range(7)] == sorted(
             data.find(f"< frame 18{k + 1} ".encode()) for k in range(7))
     finally:
-        sock.close()
+        receiver.close()
+        sender.close()

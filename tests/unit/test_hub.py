@@ -132,27 +132,6 @@ def test_frames_both_ways_and_channel_isolation(hub: CanHub, make_bus) -> None:
     assert hub.stats("y")["frames_total"] == 1
 
 
-def test_tcp_receivers_get_a_frame_before_the_in_process_members_act_on_it(
-        hub: CanHub, make_bus) -> None:
-    """As on a wire: the drives' work on a frame (a SYNC's seven TPDOs) must not delay what
-    an observer sees. The member here holds the hub's thread until the observer has it."""
-    observer_has_it = threading.Event()
-    member_saw: list[int] = []
-
-    def member(can_id: int, extended: bool, data: bytes, t: float) -> None:
-        member_saw.append(can_id)
-        observer_has_it.wait(WAIT_S)          # with the old order: the observer waits on us
-
-    hub.attach("x", member)
-    sender, observer = make_bus("x"), make_bus("x")
-    assert hub.wait_for_forwarding("x", 2, WAIT_S)
-    sync = _msg(0x080, b"", False)
-    sender.send(sync)
-    _assert_same(observer.recv(WAIT_S / 2), sync)     # before the member returned
-    observer_has_it.set()
-    assert wait_until(hub, lambda: member_saw == [0x080])
-
-
 def test_canopen_sdo_round_trip(hub: CanHub) -> None:
     def make_od() -> cod.ObjectDictionary:
         od = cod.ObjectDictionary()
@@ -327,6 +306,8 @@ def test_garbage_gets_errors_and_bus_keeps_working(hub: CanHub, make_bus) -> Non
             "< send 12345 0 >",  # neither 3 nor 8 digits
             "< send 123 9 1 2 3 4 5 6 7 8 9 >",
             "< send 123 2 1 >",
+            "< send 123 2 01 >",  # canonical digits, too few bytes for the dlc
+            "< send 123 1 01 02 >",  # and too many
             "< send 123 1 100 >",
             "< send 123 1 -1 >",
             "< send 0x1 0 >",

@@ -57,9 +57,12 @@ def run_cycle_bench(client: ApiClient, seconds: float, key: bytes | None,
     client.call("reset")
     client.call("enable")
     enable_s = time.monotonic() - t0
-    sim_pid = client.call("sim.info").get("pid") if "sim" in status else None
+    sim_info = client.call("sim.info") if "sim" in status else {}
+    sim_pid = sim_info.get("pid")
+    pids = {"daemon": pid, "sim": sim_pid, "bus": sim_info.get("bus_pid")}
+    pids = {name: p for name, p in pids.items() if p}     # a real bus has no simulator
     client.call("loop.reset_stats")
-    cpu0 = _cpu_seconds(pid), (_cpu_seconds(sim_pid) if sim_pid else 0.0)
+    cpu0 = {name: _cpu_seconds(p) for name, p in pids.items()}
     start = time.monotonic()
     rss_max = 0.0
     direction = 1
@@ -78,7 +81,7 @@ def run_cycle_bench(client: ApiClient, seconds: float, key: bytes | None,
         if sim_pid:
             bus_load.append(client.call("sim.info")["bus"]["bus_load"])
     elapsed = time.monotonic() - start
-    cpu1 = _cpu_seconds(pid), (_cpu_seconds(sim_pid) if sim_pid else 0.0)
+    cpu1 = {name: _cpu_seconds(p) for name, p in pids.items()}
     final = client.call("status")
     loop = final["loop"]
     result = {
@@ -97,8 +100,7 @@ def run_cycle_bench(client: ApiClient, seconds: float, key: bytes | None,
         "enable_s": enable_s,
         "power_on_to_enabled_s": (status["bringup_s"] or 0.0) + enable_s,
         "daemon_rss_mib": rss_max,
-        "daemon_cpu_pct": 100.0 * (cpu1[0] - cpu0[0]) / elapsed,
-        "sim_cpu_pct": 100.0 * (cpu1[1] - cpu0[1]) / elapsed,
+        **{f"{name}_cpu_pct": 100.0 * (cpu1[name] - cpu0[name]) / elapsed for name in pids},
     }
     if bus_load:
         result["bus_load_pct_mean"] = 100.0 * float(np.mean(bus_load))
