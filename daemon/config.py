@@ -47,6 +47,9 @@ class BusConfig:
     cycle_realtime_priority: int = _spec(0, lo=0, hi=99, doc="SCHED_FIFO priority of the cycle "
                                          "thread (needs LimitRTPRIO or CAP_SYS_NICE; refused: "
                                          "logged, normal priority); 0 = normal scheduling")
+    reader_realtime_priority: int = _spec(0, lo=0, hi=99, doc="SCHED_FIFO priority of the "
+                                          "bus reader thread, which hands the cycle its TPDOs "
+                                          "(below the cycle's); 0 = normal scheduling")
     sync_source: Literal["auto", "cycle", "kernel", "external"] = _spec(
         "auto", doc="who sends SYNC: the cycle thread, the kernel's broadcast manager "
                     "(SocketCAN), or another master; auto = kernel on socketcan, else cycle")

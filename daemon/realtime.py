@@ -9,6 +9,7 @@ the log: a missing privilege must never stop the daemon from starting.
 from __future__ import annotations
 
 import os
+import threading
 
 import structlog
 
@@ -18,10 +19,22 @@ log = structlog.get_logger(__name__)
 def request_fifo(priority: int, what: str) -> bool:
     """Put the calling thread under SCHED_FIFO at ``priority`` (1-99; 0 = leave it);
     True if it now runs so."""
+    return _set_fifo(0, priority, what)
+
+
+def request_fifo_for(thread: threading.Thread, priority: int, what: str) -> bool:
+    """The same for another, running thread (one a library started, such as python-can's
+    bus reader): Linux schedules threads one by one, by their kernel id."""
+    if thread.native_id is None:
+        return False
+    return _set_fifo(thread.native_id, priority, what)
+
+
+def _set_fifo(tid: int, priority: int, what: str) -> bool:
     if priority <= 0:
         return False
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
     except (PermissionError, OSError) as exc:
         log.info("realtime.unavailable", thread=what, priority=priority, reason=str(exc))
         return False

@@ -39,6 +39,7 @@ from daemon.motion_api import ERR_MOTION, MotionApi
 from daemon.path_check import PathChecker
 from daemon.cycle import BusSyncClock, CycleThread
 from daemon.notify import SystemdNotifier
+from daemon.realtime import request_fifo_for
 from daemon.robot import CommandError, Robot, RobotState
 from daemon.simlink import SimLink
 from controllers.kinematics import KINEMATIC_AXES, RobotGeometry, counts_to_joints, fk
@@ -145,6 +146,7 @@ class Daemon:
         self._subscribers: set[Any] = set()
         self._last_watchdog = 0.0
         self.started_at = time.monotonic()
+        self.reader_realtime = False            # the bus reader thread under FIFO (status)
         self.bringup_s: float | None = None
         self._exit_code = 0
 
@@ -156,6 +158,7 @@ class Daemon:
         port = self.sim.endpoint["can_endpoint"]["port"] if self.sim else None
         self.network.bus = open_bus(self.config.bus, port)
         self.network.connect()
+        self.reader_realtime = self._bus_reader_fifo()
         drives = [DriveAxis(self.network, a, self.config.drives, self.config.bus,
                             self.config.cycle_period_s) for a in self.config.axes]
         self.calibration = calibration.load(self._calibration_path(),
@@ -222,6 +225,15 @@ class Daemon:
             task.cancel()
         await self.shutdown()
         return self._exit_code
+
+    def _bus_reader_fifo(self) -> bool:
+        """python-can's reader thread hands the cycle its TPDOs: under FIFO just below the
+        cycle, it is not left behind a CPU-bound thread when the answer to a SYNC comes."""
+        readers = getattr(self.network.notifier, "_readers", [])      # python-can 4.x
+        threads = [r for r in readers if isinstance(r, threading.Thread)]
+        priority = self.config.bus.reader_realtime_priority
+        return bool(threads) and all(request_fifo_for(t, priority, "bus-reader")
+                                     for t in threads)
 
     async def _start_stop_guard(self, sim_port: int | None) -> None:
         """The pendant's STOP answered out of this process's interpreter lock
@@ -546,7 +558,8 @@ class Daemon:
                      "period_p99_us": round(stats.period_p99_us, 1),
                      "period_max_us": round(stats.period_max_us, 1),
                      "body_p99_us": round(stats.body_p99_us, 1),
-                     "realtime": self.cycle.realtime},
+                     "realtime": self.cycle.realtime,
+                     "reader_realtime": self.reader_realtime},
             "telemetry": {"recording": self.recorder and str(self.recorder.path),
                           "live_url": self.live and self.live.url,
                           **(self.recorder.status() if self.recorder else {})},

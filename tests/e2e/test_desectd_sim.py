@@ -363,8 +363,9 @@ def test_the_tracker_bench_accounts_for_every_frame_the_device_produced(daemon_s
 
 
 def test_the_realtime_threads_get_fifo_wherever_this_machine_allows_it(daemon_sim) -> None:
-    """The simulator's hub, the daemon's tracker, cycle and stop threads (sim.toml: 78, 70,
-    75, 80): granted exactly when a thread here may have SCHED_FIFO at that priority."""
+    """The simulated bus, the daemon's tracker, cycle, bus reader and stop threads
+    (sim.toml: 78, 70, 75, 74, 80): granted exactly when a thread here may have SCHED_FIFO
+    at that priority."""
     import threading
 
     from daemon.realtime import request_fifo
@@ -380,6 +381,7 @@ def test_the_realtime_threads_get_fifo_wherever_this_machine_allows_it(daemon_si
     assert daemon_sim.call("sim.info")["hub_realtime"] is may_have_fifo(78)
     assert s["tracker"]["realtime"] is may_have_fifo(70)
     assert s["loop"]["realtime"] is may_have_fifo(75)
+    assert s["loop"]["reader_realtime"] is may_have_fifo(74)
     assert s["safety"]["estop"]["realtime"] is may_have_fifo(80)
 
 

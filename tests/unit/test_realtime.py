@@ -39,3 +39,23 @@ def test_a_granted_request_puts_only_the_calling_thread_under_fifo() -> None:
     granted, policy = _in_thread(ask)
     assert policy == (os.SCHED_FIFO if granted else os.SCHED_OTHER)
     assert os.sched_getscheduler(0) == os.SCHED_OTHER          # this thread untouched
+
+
+def test_another_running_thread_can_be_put_under_fifo_by_its_kernel_id() -> None:
+    asked, done = threading.Event(), threading.Event()
+    seen: list[int] = []
+
+    def body() -> None:
+        asked.wait(10)
+        seen.append(os.sched_getscheduler(0))
+        done.set()
+    t = threading.Thread(target=body)
+    t.start()
+    try:
+        granted = realtime.request_fifo_for(t, 10, "test")
+    finally:
+        asked.set()
+        assert done.wait(10)
+        t.join(10)
+    assert seen == [os.SCHED_FIFO if granted else os.SCHED_OTHER]
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER          # the caller untouched
