@@ -35,6 +35,17 @@ async def spawn_ready(cmd: list[str], what: str, timeout_s: float,
     return proc, json.loads(line)
 
 
+async def terminate(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> None:
+    """SIGTERM, wait (off the loop), then SIGKILL if it did not go."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            await asyncio.to_thread(proc.wait, timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 def announce_ready(ready: dict[str, Any], fd: int | None) -> None:
     """The child's side: the ready line on ``fd``, or on stdout without one."""
     line = json.dumps(ready) + "\n"

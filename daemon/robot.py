@@ -533,14 +533,15 @@ class Robot:
     @contextmanager
     def _guard_locked(self) -> Iterator[None]:
         """The stop guard's lock, and its stops latched; a guard stuck holding the lock
-        (mid-stop) latches too."""
+        (mid-stop) latches too, once: a latched cycle sends only stops, which cannot
+        contradict the guard's."""
         guard = self._guard
         if guard is None:
             yield
             return
         got = guard.lock(SEND_LOCK_WAIT_S)
         try:
-            if not got:
+            if not got and not self.latch.tripped:
                 self.latch.trip("the stop guard held the send lock too long")
             self.latch.trip_for_guard(guard.stops(), GUARD_STOP_REASON)
             yield

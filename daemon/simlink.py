@@ -15,7 +15,7 @@ from typing import Any, Protocol
 import structlog
 
 from daemon.api import RpcError
-from daemon.childproc import spawn_ready
+from daemon.childproc import spawn_ready, terminate
 
 log = structlog.get_logger(__name__)
 
@@ -79,9 +79,4 @@ class SimProcess:
         return {**await self._call("sim.info"), "pid": self._proc.pid}
 
     async def close(self) -> None:
-        if self._proc.poll() is None:
-            self._proc.terminate()
-            try:
-                await asyncio.to_thread(self._proc.wait, 5.0)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
+        await terminate(self._proc)

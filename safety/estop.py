@@ -4,8 +4,10 @@ The stop path does not depend on the asyncio loop or the control cycle: the list
 its own thread blocked in ``recvfrom``, and a ``STOP`` (1) trips a lock-free latch that the
 cycle obeys before it sends anything, then (2) sends quick-stop controlwords to every axis
 itself, followed by a SYNC so the synchronous RPDOs take effect at once, even with the
-cycle hung. Release needs a valid ``ARM!`` after the stop (when a key is configured) and
-then the API ``reset``; it never resumes motion.
+cycle hung. With a stop guard (safety/stopguard.py) the guard, a process of its own, reads
+the socket and does (2) first, out of this interpreter's lock; the listener then reads what
+the guard passes on and latches. Release needs a valid ``ARM!`` after the stop (when a key
+is configured) and then the API ``reset``; it never resumes motion.
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ from typing import Any
 import structlog
 
 from daemon.api import ApiServer, invalid_params, require
-from daemon.childproc import announce_ready, spawn_ready
+from daemon.childproc import announce_ready, spawn_ready, terminate
 from daemon.client import ApiClient
 from daemon.logs import configure_logging
 from daemon.realtime import request_fifo
@@ -71,12 +71,7 @@ class HubProcess:
         self._call("bus.drop", params)
 
     async def stop(self) -> None:
-        if self._proc.poll() is None:
-            self._proc.terminate()
-            try:
-                await asyncio.to_thread(self._proc.wait, 5.0)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
+        await terminate(self._proc)
         if self._proc.stdin is not None:
             self._proc.stdin.close()
 

@@ -145,3 +145,26 @@ def test_a_stop_guard_stop_between_the_cycles_goal_and_its_send_drops_that_cycle
         observer.shutdown()
         sender.close()
         guard_side.close()
+
+
+def test_a_stop_guard_stuck_holding_the_send_lock_latches_once(rig, tmp_path) -> None:
+    """A guard hung mid-stop (its bus write blocked) holds the lock: the cycle latches
+    ESTOP once, drops what it computed from "enable", and goes on sending stops."""
+    from safety.stopguard import GuardShared
+    robot = rig.robot
+    rig.enable()
+    shared = GuardShared.create(tmp_path, len(robot.axes))
+    robot.attach_guard(shared)
+    stuck = GuardShared.open(shared.path, len(robot.axes))
+    assert stuck.lock()
+    try:
+        assert rig.wait_for(lambda: robot.state is RobotState.ESTOP)
+        cycles = rig.cycle.cycles
+        assert rig.wait_for(lambda: rig.cycle.cycles >= cycles + 10, cycles=50)
+        assert robot.latch.reason == "the stop guard held the send lock too long"
+        assert [f for f in robot.snapshot()["faults"] if f["code"] == "estop"][-1]["message"] \
+            == robot.latch.reason
+        assert robot.latch.trips == 1 and robot.stop_overtaken_cycles == 1
+    finally:
+        stuck.unlock()
+        stuck.close()
