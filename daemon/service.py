@@ -38,6 +38,7 @@ from daemon.controllers import FEEDBACK_KINDS, builtin_controllers, load_models_
 from daemon.motion_api import ERR_MOTION, MotionApi
 from daemon.path_check import PathChecker
 from daemon.cycle import BusSyncClock, CycleThread
+from daemon.memory import trim_heap
 from daemon.notify import SystemdNotifier
 from daemon.realtime import request_fifo_for
 from daemon.robot import CommandError, Robot, RobotState
@@ -202,6 +203,7 @@ class Daemon:
         if self.recorder is not None and self.runner is not None:
             self.recorder.write_metadata(MODELS_METADATA, models_metadata(self.runner))
         self._register_api()
+        trim_heap()
         await self.api.start()
         self.notifier.ready(f"{self.robot.state.value}: {len(drives)} drives up, motion disabled")
         log.info("desectd.ready", socket=self.api.path, state=self.robot.state.value)
