@@ -319,3 +319,12 @@ def test_the_report_says_the_run_in_and_which_carried_rows_lacked_it() -> None:
         "same protocol but without the tendon run-in" in text
     text = report.render(_doc(now["results"], "new", run_in_s=0.0), [task], {}, Path("."))
     assert "No tendon run-in" in text
+
+
+def test_figures_outside_the_reports_folder_are_told_apart(tmp_path: Path) -> None:
+    report_file = tmp_path / "docs" / "results.md"
+    assert not report.figures_outside(report_file, tmp_path / "docs" / "results" / "gru")
+    assert not report.figures_outside(report_file, tmp_path / "docs")
+    assert report.figures_outside(report_file, tmp_path / "exp" / "fig")
+    assert report.figures_outside(report_file, tmp_path)
+    assert not report.figures_outside(report_file, tmp_path / "docs" / "..results")

@@ -171,6 +171,13 @@ def _path_tasks(doc: dict[str, Any], tasks: list[Task], by_task: dict[str, list[
     return lines
 
 
+def figures_outside(report: str | Path, figures: str | Path) -> bool:
+    """True when the report's relative links to the figures would leave its folder (a
+    scratch folder: copied back beside the report, the links still point there)."""
+    rel = os.path.relpath(Path(figures).resolve(), Path(report).resolve().parent)
+    return rel == ".." or rel.startswith(".." + os.sep)
+
+
 def write(path: str | Path, doc: dict[str, Any], tasks: list[Task],
           figures: dict[str, Path]) -> None:
     path = Path(path)
