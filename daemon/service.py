@@ -248,7 +248,7 @@ class Daemon:
         spec = GuardSpec(bus=bus_kwargs(self.config.bus, sim_port),
                          cob_ids=[a.drive.rpdo1_cob for a in self.robot.axes],
                          controlword=self.robot.stop_controlword,
-                         sync=self.robot.produces_sync, shared=str(shared.path),
+                         shared=str(shared.path),
                          realtime_priority=self.config.safety.estop.realtime_priority)
         try:
             link = await asyncio.to_thread(GuardLink.spawn, spec, self.pendant.socket, shared)

@@ -152,7 +152,6 @@ class GuardSpec:
     bus: dict[str, Any]          # hal.bus.bus_kwargs of the daemon's bus
     cob_ids: list[int]           # every axis's RPDO1, in the order of the shared targets
     controlword: int             # the configured stop reaction's controlword
-    sync: bool                   # the daemon produces SYNC: send one after the stops
     shared: str                  # GuardShared path
     realtime_priority: int = 0
 
@@ -213,12 +212,13 @@ def open_sender(bus: dict[str, Any]) -> SocketcandSender | CanSender:
     return CanSender(kwargs)
 
 
-def stop_frames(cob_ids: Sequence[int], controlword: int, targets: Sequence[int],
-                sync: bool) -> list[can.Message]:
+def stop_frames(cob_ids: Sequence[int], controlword: int, targets: Sequence[int]
+                ) -> list[can.Message]:
+    """Quick stop on every axis, then a SYNC so the synchronous RPDOs apply now, not at the
+    next cycle's (whoever produces SYNC: the daemon's own stop does the same)."""
     frames = [can.Message(arbitration_id=cob, data=RPDO1.pack(controlword, target),
                           is_extended_id=False) for cob, target in zip(cob_ids, targets)]
-    if sync:
-        frames.append(can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False))
+    frames.append(can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False))
     return frames
 
 
@@ -229,7 +229,7 @@ def guard_stop(shared: GuardShared, sender: SocketcandSender | CanSender, spec: 
     got = shared.lock(SEND_LOCK_WAIT_S)
     try:
         number = shared.add_stop()
-        sender.send(stop_frames(spec.cob_ids, spec.controlword, shared.targets(), spec.sync))
+        sender.send(stop_frames(spec.cob_ids, spec.controlword, shared.targets()))
     finally:
         if got:
             shared.unlock()

@@ -118,7 +118,7 @@ def test_a_stop_guard_stop_between_the_cycles_goal_and_its_send_drops_that_cycle
     shared = GuardShared.create(tmp_path, len(robot.axes))
     robot.attach_guard(shared)
     spec = GuardSpec(bus={}, cob_ids=[a.drive.rpdo1_cob for a in robot.axes],
-                     controlword=robot.stop_controlword, sync=True, shared=str(shared.path))
+                     controlword=robot.stop_controlword, shared=str(shared.path))
     guard_side = GuardShared.open(shared.path, len(robot.axes))
     sender = CanSender({"interface": "virtual", "channel": rig.config.bus.channel})
     observer = can.Bus(interface="virtual", channel=rig.config.bus.channel)

@@ -35,7 +35,7 @@ class Bench:
         self.shared.write_targets(TARGETS)
         self.spec = GuardSpec(bus={"interface": "socketcand", "host": "127.0.0.1",
                                    "port": self.hub.port, "channel": CHANNEL},
-                              cob_ids=[0x200 + n for n in NODES], controlword=0x02, sync=True,
+                              cob_ids=[0x200 + n for n in NODES], controlword=0x02,
                               shared=str(self.shared.path))
         self.link = GuardLink.spawn(self.spec, self.udp, self.shared)
         self.pendant = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -138,7 +138,7 @@ def test_a_guard_that_cannot_reach_the_bus_fails_to_start_clearly(tmp_path: Path
     udp.bind(("127.0.0.1", 0))
     shared = GuardShared.create(tmp_path, 1)
     spec = GuardSpec(bus={"interface": "socketcand", "host": "127.0.0.1", "port": port,
-                          "channel": CHANNEL}, cob_ids=[0x201], controlword=2, sync=False,
+                          "channel": CHANNEL}, cob_ids=[0x201], controlword=2,
                      shared=str(shared.path))
     try:
         with pytest.raises(RuntimeError, match="the stop guard did not start"):
