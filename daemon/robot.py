@@ -495,7 +495,7 @@ class Robot:
                 for axis in self.axes:
                     self._command_axis(axis, goal, dt)
                 self._check_bending()
-                self._send_unless_stopped_since(trips, tick.started)
+                self._send_unless_stopped_since(trips, goal, tick.started)
             if self._record is not None:
                 ax = self.axes
                 self._record(tick.index, self.state.value, [a.drive.statusword for a in ax],
@@ -514,13 +514,14 @@ class Robot:
         if now - self._last_rx_time < 1.0 and tick.overrun_streak < 3:
             self._on_healthy_cycle()        # feeds the systemd watchdog
 
-    def _send_unless_stopped_since(self, trips: int, started: float) -> None:
+    def _send_unless_stopped_since(self, trips: int, goal: Goal, started: float) -> None:
         """Send this cycle's RPDOs, unless a stop tripped the latch after they were computed
-        from it: its quick stops are then (or will be) on the bus, and these must not follow
-        them. Only the send holds the send lock, so a stop waits one write at most; with a
-        stop guard the cycle also holds the guard's lock and reads its stop count under it."""
+        from it (the count moved, or an "enable" meets a set latch): its quick stops are
+        then (or will be) on the bus, and these must not follow them. Only the send holds
+        the send lock, so a stop waits one write at most; with a stop guard the cycle also
+        holds the guard's lock and reads its stop count under it."""
         with self.send_lock, self._guard_locked():
-            if self.latch.trips != trips:
+            if self.latch.trips != trips or (goal is Goal.ENABLED and self.latch.tripped):
                 self.stop_overtaken_cycles += 1
                 return
             with corked(self.network.bus):           # one write on a TCP bus (the simulator)
@@ -553,6 +554,11 @@ class Robot:
         """From now on the cycle sends in step with the stop guard (safety/stopguard.py)."""
         shared.write_targets(self._raw_targets())
         self._guard = shared
+
+    def detach_guard(self) -> None:
+        """Before the shared file is closed: no cycle uses it from here on."""
+        with self.send_lock:
+            self._guard = None
 
     @property
     def stop_controlword(self) -> int:

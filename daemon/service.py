@@ -312,6 +312,8 @@ class Daemon:
             self.runner.stop()
         await asyncio.to_thread(self.path_checker.close)
         if self.pendant is not None:
+            if self.robot is not None:
+                self.robot.detach_guard()        # the guard's file closes with the pendant
             self.pendant.close()
         if self.tracker is not None:
             await asyncio.to_thread(self.tracker.close)

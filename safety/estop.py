@@ -29,6 +29,7 @@ from safety.stopguard import GuardStop
 log = structlog.get_logger(__name__)
 
 SEND_LOCK_WAIT_S = 0.002   # the stop path waits this long for a cycle mid-send, then goes on
+OVERTAKE_WAIT_S = 0.05     # and this long more, to send again after the cycle's frames
 GUARD_STOP_REASON = "pendant STOP (stop guard)"
 
 
@@ -53,9 +54,11 @@ class EstopLatch:
     def trip(self, reason: str) -> None:
         self.armed = False                   # an ARM! from before this stop does not count
         self.reason = reason
-        self.trips += 1
         self.tripped_at = time.monotonic()
+        # set before counted: a cycle that reads ``trips`` and then ``tripped`` sees either
+        # the old count (and drops its frames when the count moved) or the latch set
         self._tripped.set()
+        self.trips += 1
 
     def trip_for_guard(self, number: int, reason: str) -> bool:
         """The stop guard's stop ``number``, latched once by whichever of the cycle (the
@@ -84,10 +87,11 @@ class StopPath:
     """What a stop does, from any thread: latch first, then the drives directly."""
 
     def __init__(self, latch: EstopLatch, send_stop: Callable[[], None],
-                 send_lock: threading.Lock) -> None:
+                 send_lock: threading.Lock, overtake_wait_s: float = OVERTAKE_WAIT_S) -> None:
         self.latch = latch
         self._send_stop = send_stop
         self._send_lock = send_lock
+        self._overtake_wait_s = overtake_wait_s
         self.last_stop_s: float | None = None     # duration of the last direct stop
         self.last_stop_by: str | None = None      # "daemon" or "stop guard"
         #: time.monotonic() when it began: system-wide, so a bench in another process can
@@ -110,14 +114,25 @@ class StopPath:
         self._record(stop.began, stop.took, "stop guard", GUARD_STOP_REASON)
 
     def _send(self) -> None:
+        """The quick stops, under the send lock when it can be had at once; a cycle stuck
+        mid-send may write its frames after them, so once it lets go they go again, last."""
         got = self._send_lock.acquire(timeout=SEND_LOCK_WAIT_S)
+        try:
+            self._send_once()
+        finally:
+            if got:
+                self._send_lock.release()
+        if not got and self._send_lock.acquire(timeout=self._overtake_wait_s):
+            try:
+                self._send_once()
+            finally:
+                self._send_lock.release()
+
+    def _send_once(self) -> None:
         try:
             self._send_stop()
         except Exception as exc:              # a dead bus must not kill the stop thread
             log.error("estop.send_failed", error=str(exc))
-        finally:
-            if got:
-                self._send_lock.release()
 
     def _record(self, began: float, took: float, by: str, reason: str) -> None:
         self.last_stop_s = took
@@ -160,7 +175,8 @@ class PendantListener:
 
     def close(self) -> None:
         self._closing.set()
-        self._thread.join(2.0)
+        if self._thread.ident is not None:       # a start that failed never ran it
+            self._thread.join(2.0)
         if self.guard is not None:
             self.guard.close()
         self._sock.close()

@@ -10,9 +10,10 @@ counter, so the guard holds no key.
 
 Ordering with the cycle (:class:`GuardShared`): the cycle sends its RPDOs holding an
 advisory lock on the shared file and, under it, reads the guard's stop count there; the
-guard takes the same lock (waiting at most ``SEND_LOCK_WAIT_S`` for a cycle stuck mid-send),
-counts its stop, then sends. No frame the cycle computed before the stop can follow the
-guard's quick stops. The file also carries the targets the cycle sent last, which the
+guard takes the same lock, counts its stop, then sends. No frame the cycle computed before
+the stop can follow the guard's quick stops: a cycle stuck mid-send is waited for at most
+``SEND_LOCK_WAIT_S``, and then the stop is sent again once that cycle lets go of the lock
+(its frames are out by then). The file also carries the targets the cycle sent last, which the
 guard's quick stops repeat (a drive in quick stop ignores them; they must still be sane).
 
 If the daemon goes away without its goodbye (killed, crashed), the guard stops the drives
@@ -49,6 +50,8 @@ from safety.pendant import STOP
 log = structlog.get_logger("stopguard")
 
 SEND_LOCK_WAIT_S = 0.002    # a cycle stuck mid-send is waited for this long, then overtaken
+OVERTAKE_WAIT_S = 0.05      # and this long more, to send the stop again after its frames
+SEND_TIMEOUT_S = 0.05       # a bus write that blocks longer fails (the daemon then sends)
 SYNC_COB_ID = 0x080
 RPDO1 = struct.Struct("<Hi")            # controlword, target position (hal.axes mapping)
 
@@ -154,6 +157,7 @@ class GuardSpec:
     controlword: int             # the configured stop reaction's controlword
     shared: str                  # GuardShared path
     realtime_priority: int = 0
+    overtake_wait_s: float = OVERTAKE_WAIT_S
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -173,7 +177,7 @@ class SocketcandSender:
         self._expect(b"< hi >")
         self._sock.sendall(f"< open {channel} >".encode("ascii"))
         self._expect(b"< ok >")
-        self._sock.settimeout(None)
+        self._sock.settimeout(SEND_TIMEOUT_S)   # a stalled server must not hang the guard
 
     def _expect(self, reply: bytes) -> None:
         got = b""
@@ -224,16 +228,26 @@ def stop_frames(cob_ids: Sequence[int], controlword: int, targets: Sequence[int]
 
 def guard_stop(shared: GuardShared, sender: SocketcandSender | CanSender, spec: GuardSpec
                ) -> GuardStop:
-    """Count the stop and send it, in that order under the send lock."""
+    """Count the stop and send it, in that order under the send lock. A cycle that held the
+    lock too long (stuck mid-send) may write its frames after ours: once it lets go they
+    are out, and the stop goes again, last (a drive whose 0x605A allows it would otherwise
+    leave quick stop on that cycle's enable)."""
     began = time.monotonic()
     got = shared.lock(SEND_LOCK_WAIT_S)
     try:
         number = shared.add_stop()
-        sender.send(stop_frames(spec.cob_ids, spec.controlword, shared.targets()))
+        frames = stop_frames(spec.cob_ids, spec.controlword, shared.targets())
+        sender.send(frames)
     finally:
         if got:
             shared.unlock()
-    return GuardStop(number, began, time.monotonic() - began, sent=True)
+    took = time.monotonic() - began
+    if not got and shared.lock(spec.overtake_wait_s):
+        try:
+            sender.send(frames)
+        finally:
+            shared.unlock()
+    return GuardStop(number, began, took, sent=True)
 
 
 class Guard:

@@ -55,7 +55,7 @@ _MAX_COMMAND_BYTES = 1024
 _MAX_HELD = 10_000
 _READ_CHUNK = 65536
 _STD_ID_MAX = 0x7FF
-_CANONICAL_SEND = re.compile(rb"send ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8}) ([0-8])((?: [0-9A-Fa-f]{2})*)")
+_CANONICAL_SEND = re.compile(rb"send ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8}) ([0-8])((?: [0-9A-Fa-f]{1,2})*)")
 _EXT_ID_MAX = 0x1FFFFFFF
 
 
@@ -406,13 +406,13 @@ class CanHub:
             self._queue(client, line)
 
     def _send_canonical(self, client: _Client, body: bytes) -> bool:
-        """The frames python-can sends (3 or 8 id digits, 2 per byte), parsed at once; any
-        other form, and any doubt, goes to the full parser and its error replies."""
+        """The frames python-can sends (3 or 8 id digits, 1 or 2 per byte), parsed at once;
+        any other form, and any doubt, goes to the full parser and its error replies."""
         match = _CANONICAL_SEND.fullmatch(body.strip())
         if match is None or client.channel is None:
             return False
         id_text, dlc, data_text = match.groups()
-        data = bytes.fromhex(data_text.decode("ascii"))
+        data = bytes(int(b, 16) for b in data_text.split())
         can_id, extended = int(id_text, 16), len(id_text) == 8
         if len(data) != int(dlc) or can_id > (_EXT_ID_MAX if extended else _STD_ID_MAX):
             return False

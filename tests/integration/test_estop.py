@@ -168,3 +168,35 @@ def test_a_stop_guard_stuck_holding_the_send_lock_latches_once(rig, tmp_path) ->
     finally:
         stuck.unlock()
         stuck.close()
+
+
+def test_an_enable_computed_before_the_latch_was_set_is_never_sent(rig) -> None:
+    """A trip sets the latch before it counts the trip: a cycle that read the old count
+    and then finds the latch set drops the "enable" it computed (the half-done trip is
+    made here from the cycle itself, between its goal and its send)."""
+    from hal.cia402 import Cw
+    robot = rig.robot
+    rig.enable()
+    sent: list[int] = []
+    for axis in robot.axes:
+        real_send = axis.drive.send
+
+        def recording(cw: int, target: int, real_send=real_send) -> None:
+            sent.append(cw & 0x8F)
+            real_send(cw, target)
+        axis.drive.send = recording
+    real_check, injected_at = robot._check_bending, []
+
+    def half_trip_once() -> None:
+        real_check()
+        if not injected_at:
+            injected_at.append(len(sent))
+            robot.latch._tripped.set()                 # the first half of a trip
+    robot._check_bending = half_trip_once
+    try:
+        assert rig.wait_for(lambda: bool(injected_at) and robot.stop_overtaken_cycles == 1)
+        robot.stop_path.stop("the trip's second half")
+        assert rig.wait_for(lambda: robot.state is RobotState.ESTOP)
+        assert all(cw != Cw.ENABLE_OPERATION for cw in sent[injected_at[0]:])
+    finally:
+        robot._check_bending = real_check

@@ -36,7 +36,7 @@ class Bench:
         self.spec = GuardSpec(bus={"interface": "socketcand", "host": "127.0.0.1",
                                    "port": self.hub.port, "channel": CHANNEL},
                               cob_ids=[0x200 + n for n in NODES], controlword=0x02,
-                              shared=str(self.shared.path))
+                              shared=str(self.shared.path), overtake_wait_s=10.0)
         self.link = GuardLink.spawn(self.spec, self.udp, self.shared)
         self.pendant = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
@@ -103,15 +103,21 @@ def test_everything_else_is_passed_on_untouched_and_sends_nothing(bench: Bench) 
     assert bench.shared.stops() == 1
 
 
-def test_a_held_send_lock_delays_the_stop_but_does_not_block_it(bench: Bench) -> None:
+def test_a_held_send_lock_delays_the_stop_and_it_goes_again_once_released(
+        bench: Bench) -> None:
+    """A cycle stuck mid-send: the stop goes after 2 ms, and again once the cycle's frames
+    are out, so that the last word on the bus is the stop's."""
     cycle_side = GuardShared.open(bench.shared.path, len(NODES))   # another open: flock bites
     try:
         assert cycle_side.lock()
         bench.send(b"STOP")
         _assert_quick_stops(bench.frames(len(NODES) + 1))
-        assert bench.next_message().stop is not None
     finally:
         cycle_side.unlock()
+    try:
+        _assert_quick_stops(bench.frames(len(NODES) + 1))
+        assert bench.next_message().stop is not None
+    finally:
         cycle_side.close()
 
 

@@ -68,7 +68,8 @@ def test_stop_datagram_stops_the_drives(rig) -> None:
 
 
 def test_stop_goes_through_while_the_send_lock_is_held(tmp_path: Path) -> None:
-    """A cycle stuck mid-send holds the send lock: the stop path goes on after 2 ms."""
+    """A cycle stuck mid-send holds the send lock: the stop path goes on after 2 ms (and
+    gives up sending again after 50 ms more)."""
     drives = Drives()
     lock = threading.Lock()
     path = StopPath(EstopLatch(keyed=False), drives.send_stop, lock)
@@ -152,3 +153,26 @@ def test_a_stop_guard_stop_is_latched_once_and_copied_only_when_its_bus_refused(
     assert latch.trips == 1
     path.after_guard(GuardStop(2, 13.0, 0.001, sent=False))            # its bus refused
     assert drives.stops == 1 and latch.trips == 2
+
+
+def test_a_stop_that_overtook_a_cycle_mid_send_goes_again_once_it_lets_go() -> None:
+    """The cycle's frames, written after the stop's, would leave the last word to them."""
+    drives = Drives()
+    lock = threading.Lock()
+    lock.acquire()                                        # a cycle in the middle of its send
+
+    def send_stop() -> None:
+        drives.send_stop()
+        if drives.stops == 1:
+            threading.Thread(target=lock.release).start()  # ... which then finishes
+    StopPath(EstopLatch(keyed=False), send_stop, lock, overtake_wait_s=10.0).stop("test")
+    assert drives.stops == 2 and not lock.locked()
+
+
+def test_a_listener_that_never_started_closes_cleanly(tmp_path: Path) -> None:
+    """A daemon whose start failed before the listener ran still shuts down."""
+    store = CounterStore(tmp_path / "counter")
+    listener = PendantListener("127.0.0.1", 0, Verifier(KEY, 0), store,
+                               StopPath(EstopLatch(keyed=True), Drives().send_stop,
+                                        threading.Lock()))
+    listener.close()
