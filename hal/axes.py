@@ -13,7 +13,6 @@ callback blocks the thread that would deliver its answer).
 
 from __future__ import annotations
 
-import struct
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -28,7 +27,7 @@ from canopen.sdo import SdoVariable
 from canopen.sdo.exceptions import SdoCommunicationError, SdoError
 
 from daemon.config import AxisConfig, BusConfig, DriveConfig
-from hal.cia402 import Cia402Driver
+from hal.cia402 import RPDO1, Cia402Driver
 from hal.emcy import describe_emcy
 
 log = structlog.get_logger(__name__)
@@ -38,7 +37,6 @@ MODE_CODES = {"pp": 1, "csp": 8}
 MODE_SUPPORT_BIT = {1: 0, 8: 7}      # 0x6502 bit per mode
 NMT_RESET_COMMUNICATION, NMT_START = 0x82, 0x01
 SDO_ATTEMPTS = 3
-_RPDO1 = struct.Struct("<Hi")      # controlword, target position
 
 
 class BringUpError(RuntimeError):
@@ -278,7 +276,7 @@ class DriveAxis:
         bring-up wrote and read back. Packed directly: this runs 7 times a cycle and on
         the e-stop path, where canopen's per-variable encoding costs ~30 us a frame."""
         self._network.send_message(self.rpdo1_cob,
-                                   _RPDO1.pack(controlword, target + self.zero_offset))
+                                   RPDO1.pack(controlword, target + self.zero_offset))
 
     def read_fault_info(self) -> dict[str, int]:
         """0x1001 and 0x603F after a fault; blocking SDO, never from the notifier thread."""

@@ -9,6 +9,7 @@ the latest TPDO and returns the controlword for the next RPDO.
 from __future__ import annotations
 
 import enum
+import struct
 from dataclasses import dataclass
 
 
@@ -50,6 +51,11 @@ _SW_BIT_NAMES = (
     (SW_INTERNAL_LIMIT, "internal limit active"), (SW_SETPOINT_ACK, "set-point ack / following"),
     (SW_FOLLOWING_ERROR, "following error"),
 )
+
+
+#: RPDO1 as bring-up maps it (hal/axes.py): controlword (U16) + target position (I32);
+#: packed directly by the cycle and by both stop paths
+RPDO1 = struct.Struct("<Hi")
 
 
 class Cw(enum.IntEnum):

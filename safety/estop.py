@@ -63,6 +63,8 @@ class EstopLatch:
     def trip_for_guard(self, number: int, reason: str) -> bool:
         """The stop guard's stop ``number``, latched once by whichever of the cycle (the
         shared count) and the listener (the forwarded STOP) sees it first."""
+        if number <= self.guard_stops:       # every cycle asks: no lock for the usual answer
+            return False
         with self._guard_lock:
             if number <= self.guard_stops:
                 return False

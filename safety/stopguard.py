@@ -45,6 +45,7 @@ from can.interfaces.socketcand.socketcand import convert_can_message_to_ascii_me
 
 from daemon.logs import configure_logging
 from daemon.realtime import request_fifo
+from hal.cia402 import RPDO1
 from safety.pendant import STOP
 
 log = structlog.get_logger("stopguard")
@@ -53,7 +54,6 @@ SEND_LOCK_WAIT_S = 0.002    # a cycle stuck mid-send is waited for this long, th
 OVERTAKE_WAIT_S = 0.05      # and this long more, to send the stop again after its frames
 SEND_TIMEOUT_S = 0.05       # a bus write that blocks longer fails (the daemon then sends)
 SYNC_COB_ID = 0x080
-RPDO1 = struct.Struct("<Hi")            # controlword, target position (hal.axes mapping)
 
 # guard → daemon messages on the link (SOCK_SEQPACKET: one message per send)
 READY, FORWARD, STOPPED = b"R", b"D", b"S"
@@ -63,6 +63,7 @@ GOODBYE = b"B"
 DAEMON_GONE = "daemon gone"
 
 _COUNT = struct.Struct("<Q")
+_TARGET = struct.Struct("<i")
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,6 @@ class GuardStop:
     began: float        # time.monotonic() (one clock for every process)
     took: float         # seconds to the frames written
     sent: bool          # False: the bus refused them (the daemon sends its own)
-_TARGET = struct.Struct("<i")
 
 
 class GuardShared:
@@ -107,11 +107,8 @@ class GuardShared:
             raise ValueError(f"{path}: not a stop guard file for {axes} axes")
         return cls(path, axes, fd)
 
-    def lock(self, timeout_s: float | None = None) -> bool:
-        """Take the send lock; with a timeout, False when it could not be had in time."""
-        if timeout_s is None:
-            fcntl.flock(self._fd, fcntl.LOCK_EX)
-            return True
+    def lock(self, timeout_s: float) -> bool:
+        """Take the send lock; False when it could not be had within ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
         while True:
             try:

@@ -156,7 +156,7 @@ def test_a_stop_guard_stuck_holding_the_send_lock_latches_once(rig, tmp_path) ->
     shared = GuardShared.create(tmp_path, len(robot.axes))
     robot.attach_guard(shared)
     stuck = GuardShared.open(shared.path, len(robot.axes))
-    assert stuck.lock()
+    assert stuck.lock(5.0)
     try:
         assert rig.wait_for(lambda: robot.state is RobotState.ESTOP)
         cycles = rig.cycle.cycles

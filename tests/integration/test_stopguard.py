@@ -109,7 +109,7 @@ def test_a_held_send_lock_delays_the_stop_and_it_goes_again_once_released(
     are out, so that the last word on the bus is the stop's."""
     cycle_side = GuardShared.open(bench.shared.path, len(NODES))   # another open: flock bites
     try:
-        assert cycle_side.lock()
+        assert cycle_side.lock(5.0)
         bench.send(b"STOP")
         _assert_quick_stops(bench.frames(len(NODES) + 1))
     finally:

@@ -15,8 +15,13 @@ def _rss_bytes() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-@pytest.mark.skipif(ctypes.util.find_library("c") is None or not os.path.exists("/proc/self/statm"),
-                    reason="needs a C library and /proc (Linux)")
+def _has_malloc_trim() -> bool:
+    name = ctypes.util.find_library("c")
+    return name is not None and hasattr(ctypes.CDLL(name), "malloc_trim")
+
+
+@pytest.mark.skipif(not _has_malloc_trim() or not os.path.exists("/proc/self/statm"),
+                    reason="needs glibc's malloc_trim and /proc (Linux with glibc)")
 def test_freed_heap_below_live_blocks_is_handed_back() -> None:
     # 100 KiB blocks come from the heap (under glibc's mmap threshold); a live block after
     # each keeps free() itself from shrinking the heap: only a trim returns the pages
