@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from controllers.base import ControlContext
 from controllers.kinematics import counts_to_joints, fk
@@ -58,3 +59,31 @@ def test_some_waypoints_are_rests_and_some_lie_near_the_straight_home_pose() -> 
     heights = [fk(counts_to_joints(u, CTX.geometry, CTX.counts_per_unit), CTX.geometry)[0][1]
                for u in points]
     assert min(heights) < exc.space.dome_margin_mm       # the dome's base band is covered
+
+
+def test_focused_pose_waypoints_lie_near_the_focus_points_within_the_tilt_band() -> None:
+    points = ((-6.0, 8.0, 0.0), (6.0, 8.0, 0.0))
+    space = ExcitationSpace(task_fraction=1.0, focus_points=points, focus_radius_mm=1.5,
+                            min_tilt_deg=20.0, tilt_deg=35.0, max_bend_deg=88.0)
+    waypoints = Excitation(CTX, Dome(), seed=7, space=space).chunk(np.zeros(6), 120.0)[0]
+    moved = waypoints[~np.all(waypoints == 0.0, axis=1)]
+    tips = np.array([fk(counts_to_joints(u, CTX.geometry, CTX.counts_per_unit), CTX.geometry)[0]
+                     for u in moved])
+    nearest = np.min(np.linalg.norm(tips[:, None, :] - np.array(points)[None], axis=2), axis=1)
+    assert len(moved) > 20 and np.all(nearest <= 1.5 + 0.05)     # the IK's tolerance
+    tilts = _tool_tilts_deg(moved)
+    assert np.all((tilts >= 20.0 - 0.5) & (tilts <= 35.0 + 0.5))
+    assert np.any(nearest > 1.0) and np.ptp(tilts) > 10.0         # spread, not one pose
+
+
+@pytest.mark.parametrize("bad, says", [
+    ({"max_bend_deg": 90.0}, "max_bend_deg"),
+    ({"min_tilt_deg": 36.0}, "min_tilt_deg"),
+    ({"task_fraction": 1.5}, "task_fraction"),
+    ({"task_fraction": 0.0, "focus_points": ((0.0, 8.0, 0.0),)}, "focus_points need"),
+    ({"focus_radius_mm": 0.0}, "focus_radius_mm"),
+    ({"focus_points": ((0.0, float("nan"), 0.0),)}, "three finite"),
+])
+def test_a_space_no_waypoint_can_come_from_is_refused(bad: dict, says: str) -> None:
+    with pytest.raises(ValueError, match=says):
+        ExcitationSpace(**bad)

@@ -14,6 +14,7 @@ import math
 import threading
 import time
 from collections import deque
+import dataclasses
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -26,7 +27,7 @@ from controllers.base import ControlContext
 from controllers.kinematics import KINEMATIC_AXES, JointLimits, RobotGeometry
 from daemon.client import ApiClient, ApiError
 from safety.workspace import Dome
-from tools.lib.excitation import Excitation
+from tools.lib.excitation import Excitation, ExcitationSpace
 from daemon.version import code_version
 
 CHUNK_S = 20.0          # motor-space waypoints sent per move_counts call
@@ -123,20 +124,23 @@ class FaultBudget:
 def run_acquisition(client: ApiClient, motion_client: ApiClient, out: Path, *, duration_s: float,
                     rate_hz: float, seed: int, checkpoint_s: float = 60.0,
                     progress: Callable[[int], None] | None = None,
-                    recover: Callable[[], None] | None = None) -> dict[str, Any]:
+                    recover: Callable[[], None] | None = None,
+                    space: ExcitationSpace | None = None) -> dict[str, Any]:
     """Drive random waypoints and record for ``duration_s``; returns the saved meta.
 
     ``recover`` (sim only): called when the robot leaves ENABLED (a fault on a busy machine);
     it must bring it back to ENABLED. The sample before the gap is marked unusable, so no
     training window spans it, and the faults are counted in the metadata; more than
     :class:`FaultBudget` allows end the acquisition. Without it, the first fault ends the
-    acquisition (on hardware the operator decides).
+    acquisition (on hardware the operator decides). ``space``: where the waypoints are
+    drawn (default :class:`ExcitationSpace`); it is saved in ``meta.excitation``.
     """
     status = client.call("status")
     if status["state"] != "ENABLED":
         raise SystemExit(f"the robot must be ENABLED to acquire (state {status['state']})")
     ctx, dome = context_from_status(status)
-    excitation = Excitation(ctx, dome, seed)
+    space = space or ExcitationSpace()
+    excitation = Excitation(ctx, dome, seed, space)
     sim = status.get("sim")
     twin_hash = client.call("sim.info").get("twin_params_hash", "") if sim else ""
     meta = {"format_version": dataset.FORMAT_VERSION, "rate_hz": rate_hz, "seed": seed,
@@ -144,7 +148,8 @@ def run_acquisition(client: ApiClient, motion_client: ApiClient, out: Path, *, d
             "counts_per_unit": [float(v) for v in ctx.counts_per_unit],
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "code_version": code_version(), "requested_duration_s": duration_s,
-            "source": "sim" if sim else "hardware", "tool": "tools/acquire"}
+            "source": "sim" if sim else "hardware", "tool": "tools/acquire",
+            "excitation": dataclasses.asdict(space)}
     rec = Recorder(rate_hz, dome, meta)
     stop = threading.Event()
     failure: list[str] = []

@@ -2,9 +2,9 @@
 
 Waypoints drawn either in a box of bending (per segment, any direction), rotation and
 translation, or, a fraction ``task_fraction`` of them, as tip poses (a point in the dome,
-the tool axis tilted up to ``tilt_deg`` from +Y in any direction, a little roll) solved by
-the nominal inverse kinematics, so the poses the tasks and the operator use are covered
-densely, not only by chance; kept only when the nominal model puts the tip — at the waypoint and along the
+or near one of ``focus_points``; the tool axis tilted ``min_tilt_deg``..``tilt_deg`` from +Y
+in any direction, a little roll) solved by the nominal inverse kinematics, so the poses the
+tasks and the operator use are covered densely, not only by chance; kept only when the nominal model puts the tip — at the waypoint and along the
 straight motor-space segment to it — inside the training dome (shrunk by a margin, since the
 real tip differs from the model). Durations are random too, but never so short that an axis
 would need more than ``speed_fraction`` of its velocity limit on the min-jerk segment.
@@ -43,10 +43,28 @@ class ExcitationSpace:
     rest_s: tuple[float, float] = (0.5, 2.0)   # ... this long
     task_fraction: float = 0.5           # waypoints drawn as tip poses (the rest in joints)
     tilt_deg: float = 35.0               # tool axis from +Y, for those (task B tilts 30°)
+    min_tilt_deg: float = 0.0            # ... and at least this (uniform on the band)
+    focus_points: tuple[tuple[float, float, float], ...] = ()   # tip points (mm) those are
+    focus_radius_mm: float = 1.5         # drawn within this of, instead of anywhere in the dome
     roll_deg: float = 20.0               # +- about the tool axis, for those
     dome_margin_mm: float = 2.0
     speed_fraction: float = 0.6
     max_tries: int = 1000
+
+    def __post_init__(self) -> None:
+        """Refuse a space no waypoint can come from, before any motion."""
+        if not 0.0 < self.max_bend_deg < 90.0:
+            raise ValueError("max_bend_deg must be in (0, 90): the bending limit faults at 90°")
+        if not 0.0 <= self.min_tilt_deg <= self.tilt_deg < 90.0:
+            raise ValueError("need 0 <= min_tilt_deg <= tilt_deg < 90")
+        if not 0.0 <= self.task_fraction <= 1.0:
+            raise ValueError("task_fraction must be in [0, 1]")
+        if self.focus_points and not self.task_fraction > 0.0:
+            raise ValueError("focus_points need task_fraction > 0 (only pose waypoints use them)")
+        if not self.focus_radius_mm > 0.0:
+            raise ValueError("focus_radius_mm must be > 0")
+        if any(len(p) != 3 or not all(math.isfinite(v) for v in p) for p in self.focus_points):
+            raise ValueError("each focus point is three finite coordinates (mm)")
 
 
 class Excitation:
@@ -74,20 +92,37 @@ class Excitation:
 
     def _random_pose_joints(self) -> FloatArray | None:
         """Joints of a random tip pose, or None where the nominal model cannot reach it."""
-        sp, rng, inner = self.space, self.rng, self.inner
-        while True:
-            p = rng.uniform((-inner.radius_mm, inner.base_y_mm, -inner.radius_mm),
-                            (inner.radius_mm, inner.base_y_mm + inner.height_mm, inner.radius_mm))
-            if inner.contains(p):
-                break
+        sp, rng = self.space, self.rng
+        p = self._random_tip_point()
+        if p is None:
+            return None
         direction = rng.uniform(0.0, 2.0 * math.pi)
-        tilt = math.radians(sp.tilt_deg) * math.sqrt(rng.uniform())    # uniform on the cap
+        lo, hi = math.radians(sp.min_tilt_deg), math.radians(sp.tilt_deg)
+        tilt = math.sqrt(lo * lo + (hi * hi - lo * lo) * rng.uniform())   # ~uniform on the band
         roll = math.radians(rng.uniform(-sp.roll_deg, sp.roll_deg))
         R = (so3_exp(tilt * np.array([math.cos(direction), 0.0, math.sin(direction)]))
              @ so3_exp((0.0, roll, 0.0)))
         q, info = ik(p, R, np.zeros(6), self.ctx.geometry, limits=self.ctx.joint_limits)
         bend_ok = all(math.hypot(q[i], q[i + 1]) <= math.radians(sp.max_bend_deg) for i in (0, 2))
         return q if info.converged and bend_ok else None
+
+    def _random_tip_point(self) -> FloatArray | None:
+        """Uniform in the inner dome, or in the ball around a random focus point (None when
+        that draw fell outside the dome: the caller draws again)."""
+        sp, rng, inner = self.space, self.rng, self.inner
+        if sp.focus_points:
+            centre = np.asarray(sp.focus_points[int(rng.integers(len(sp.focus_points)))])
+            while True:
+                offset = rng.uniform(-1.0, 1.0, 3)
+                if offset @ offset <= 1.0:
+                    break
+            p = centre + sp.focus_radius_mm * offset
+            return p if inner.contains(p) else None
+        while True:
+            p = rng.uniform((-inner.radius_mm, inner.base_y_mm, -inner.radius_mm),
+                            (inner.radius_mm, inner.base_y_mm + inner.height_mm, inner.radius_mm))
+            if inner.contains(p):
+                return p
 
     def _tip_inside(self, counts: FloatArray) -> bool:
         ctx = self.ctx
