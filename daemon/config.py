@@ -258,6 +258,10 @@ class SimConfig:
     hub_realtime_priority: int = _spec(0, lo=0, hi=99, doc="SCHED_FIFO priority of the "
                                        "simulated bus (its own process, hal/sim/hubprocess.py)"
                                        "; 0 = normal scheduling")
+    drives_realtime_priority: int = _spec(0, lo=0, hi=99, doc="SCHED_FIFO priority of the "
+                                          "simulated drives' bus reader, which answers SYNC "
+                                          "(their clock one below): a loaded machine delays "
+                                          "their answers no more than hardware's; 0 = normal")
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,14 @@ def request_fifo_for(thread: threading.Thread, priority: int, what: str) -> bool
     return _set_fifo(thread.native_id, priority, what)
 
 
+def request_fifo_for_readers(notifier: object, priority: int, what: str) -> bool:
+    """FIFO for every reader thread of a python-can ``Notifier`` (4.x keeps them in
+    ``_readers``); False when there is none, or one was refused."""
+    readers = getattr(notifier, "_readers", [])
+    threads = [r for r in readers if isinstance(r, threading.Thread)]
+    return bool(threads) and all(request_fifo_for(t, priority, what) for t in threads)
+
+
 def _set_fifo(tid: int, priority: int, what: str) -> bool:
     if priority <= 0:
         return False

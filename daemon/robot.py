@@ -198,6 +198,7 @@ class Robot:
         self.send_lock = threading.Lock()       # one writer of the RPDOs at a time
         self.stop_path = StopPath(self.latch, self._send_stop_all, self.send_lock)
         self.stop_overtaken_cycles = 0            # cycles whose frames a stop overtook
+        self.tpdo_late_cycles = 0               # cycles that went on before every TPDO came
         self._guard: GuardShared | None = None
         self.produces_sync = produces_sync      # False: the SYNC comes from the kernel/bus
         self.network = network
@@ -483,7 +484,8 @@ class Robot:
             if self.produces_sync:
                 self.arm_rx()
                 self.network.sync.transmit()
-            self._rx_event.wait(self.config.bus.tpdo_wait_us / 1e6)
+            if not self._rx_event.wait(self.config.bus.tpdo_wait_us / 1e6):
+                self.tpdo_late_cycles += 1
             now = time.monotonic()
             with self._lock:
                 self._check_inputs(now)

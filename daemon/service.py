@@ -40,7 +40,7 @@ from daemon.path_check import PathChecker
 from daemon.cycle import BusSyncClock, CycleThread
 from daemon.memory import trim_heap
 from daemon.notify import SystemdNotifier
-from daemon.realtime import request_fifo_for
+from daemon.realtime import request_fifo_for_readers
 from daemon.robot import CommandError, Robot, RobotState
 from daemon.simlink import SimLink
 from controllers.kinematics import KINEMATIC_AXES, RobotGeometry, counts_to_joints, fk
@@ -231,11 +231,8 @@ class Daemon:
     def _bus_reader_fifo(self) -> bool:
         """python-can's reader thread hands the cycle its TPDOs: under FIFO just below the
         cycle, it is not left behind a CPU-bound thread when the answer to a SYNC comes."""
-        readers = getattr(self.network.notifier, "_readers", [])      # python-can 4.x
-        threads = [r for r in readers if isinstance(r, threading.Thread)]
-        priority = self.config.bus.reader_realtime_priority
-        return bool(threads) and all(request_fifo_for(t, priority, "bus-reader")
-                                     for t in threads)
+        return request_fifo_for_readers(self.network.notifier,
+                                        self.config.bus.reader_realtime_priority, "bus-reader")
 
     async def _start_stop_guard(self, sim_port: int | None) -> None:
         """The pendant's STOP answered out of this process's interpreter lock
@@ -562,6 +559,7 @@ class Daemon:
                      "period_p99_us": round(stats.period_p99_us, 1),
                      "period_max_us": round(stats.period_max_us, 1),
                      "body_p99_us": round(stats.body_p99_us, 1),
+                     "tpdo_late_cycles": self.robot.tpdo_late_cycles,
                      "realtime": self.cycle.realtime,
                      "reader_realtime": self.reader_realtime},
             "telemetry": {"recording": self.recorder and str(self.recorder.path),

@@ -172,7 +172,7 @@ async def _main(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = _parse_args(argv)
     configure_logging("info")
-    sys.setswitchinterval(0.0005)    # the bus reader and the drive clock share the GIL
+    sys.setswitchinterval(0.0001)    # the bus reader and the drive clock share the GIL
     try:
         return asyncio.run(_main(args))
     except ConfigError as exc:

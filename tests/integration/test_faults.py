@@ -33,9 +33,11 @@ def test_drive_fault_latches_fault_and_reset_clears_it(rig) -> None:
 def test_silent_node_faults_within_its_heartbeat_timeout(rig) -> None:
     rig.enable()
     t0 = time.monotonic()
+    late = rig.robot.tpdo_late_cycles
     rig.sim.inject("node_silent", {"node": 5})
     assert rig.wait_for(lambda: "node_silent" in rig.fault_codes()), rig.robot.snapshot()
     detected = time.monotonic() - t0
+    assert rig.robot.tpdo_late_cycles - late >= 5        # each cycle waited out its TPDO
     assert rig.state() is RobotState.FAULT
     timeout = rig.config.bus.node_heartbeat_timeout_ms / 1000.0
     silent = [f["message"] for f in rig.robot.snapshot()["faults"] if f["code"] == "node_silent"]

@@ -20,9 +20,9 @@ from daemon.client import ApiClient
 from tools.lib.daemonproc import ready_robot
 
 
-def _loop(client: ApiClient) -> tuple[int, int, int]:
+def _loop(client: ApiClient) -> tuple[int, int, int, int]:
     loop = client.call("status")["loop"]
-    return loop["cycles"], loop["missed_deadlines"], loop["overruns"]
+    return loop["cycles"], loop["missed_deadlines"], loop["overruns"], loop["tpdo_late_cycles"]
 
 
 def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: bool = True
@@ -65,9 +65,11 @@ def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: bool 
         "swap_phase_cycles": c2[0] - c1[0],
         "swap_phase_missed_deadlines": c2[1] - c1[1],
         "swap_phase_overruns": c2[2] - c1[2],
+        "swap_phase_tpdo_late_cycles": c2[3] - c1[3],
         "baseline_phase_cycles": c1[0] - c0[0],
         "baseline_phase_missed_deadlines": c1[1] - c0[1],
         "baseline_phase_overruns": c1[2] - c0[2],
+        "baseline_phase_tpdo_late_cycles": c1[3] - c0[3],
         "swap_fallbacks": len(status["controller"]["fallbacks"]),
         "swap_faults": len(final["faults"]),
         "swap_fault_messages": [f["message"] for f in final["faults"]],
