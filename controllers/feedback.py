@@ -28,8 +28,11 @@ time, so that pose is what was being commanded then). Safety of the loop:
   model error is new, are followed in a fraction of their second; measured with
   ``tools/bench plant --hybrid``, docs/controllers.md);
 * while the feed-forward reports its last command held at a limit (``saturated``, e.g. a
-  learned model scaled back to the bending limit), the offset may shrink but not grow: the
-  error it cannot remove is not wound up, to be unwound slowly once the pose is reachable;
+  learned model scaled back to the bending limit), the orientation offset may shrink but
+  not grow: the tilt the limit withholds is not wound up, to be unwound slowly once the
+  pose is reachable. The position offset goes on integrating (clamped and rate-limited as
+  ever): the other joints still move the tip, and holding it too left task B's outward
+  tilts, where the distal bend sits at its limit, ~1 mm off (docs/controllers.md);
 * ``error="tracking"`` integrates only while the reference is slow enough
   (``max_ref_speed_mm_s``, ``max_ref_rate_deg_s`` over the ``REF_RATE_SPAN_S`` before the
   sample): while it moves fast the tracking error is mostly the loop's lag (tracker, drives,
@@ -146,12 +149,10 @@ class TrackerFeedback:
         dt = max(since, 0.0)
         dp = _clamp(self.dp + _clamp(g * step_p, self.max_rate_mm_s * dt), self.max_offset_mm)
         dw = _clamp(self.dw + _clamp(g * step_w, self.max_rate_rad_s * dt), self.max_offset_rad)
-        if self._saturated is not None and self._saturated():       # anti-windup
-            grows_p = np.linalg.norm(dp) > np.linalg.norm(self.dp)
-            grows_w = np.linalg.norm(dw) > np.linalg.norm(self.dw)
-            self.held_saturated += int(grows_p or grows_w)
-            dp = self.dp if grows_p else dp
-            dw = self.dw if grows_w else dw
+        if self._saturated is not None and self._saturated() \
+                and np.linalg.norm(dw) > np.linalg.norm(self.dw):     # anti-windup
+            self.held_saturated += 1
+            dw = self.dw
         self.dp, self.dw = dp, dw
         self.updates += 1
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -125,26 +127,35 @@ def test_a_learned_feedforward_on_target_is_left_alone_and_a_tracking_error_inte
         TrackerFeedback(Recording(), CTX, kind="hybrid", name="h", error="both")
 
 
-def test_while_the_feedforward_is_saturated_the_offset_may_shrink_but_not_grow() -> None:
-    """Anti-windup: an error the feed-forward cannot remove (held at the bending limit) is
-    not integrated, so nothing is left to unwind once the pose is reachable again."""
+def test_while_the_feedforward_is_saturated_its_tilt_offset_may_shrink_but_not_grow() -> None:
+    """Anti-windup: the orientation error the feed-forward cannot remove (its bend held at
+    the limit) is not integrated, so nothing is left to unwind once the pose is reachable
+    again; the position error goes on being integrated, since the other joints can still
+    move the tip."""
     at_limit = {"now": False}
     inner = Recording()
     fb = TrackerFeedback(inner, CTX, kind="hybrid", name="h", gain=0.5, error="tracking",
                          saturated=lambda: at_limit["now"], **FAST)
     short = REF.position + [-0.4, 0, 0]                       # 0.4 mm short in X
-    fb.step(_inp(1.0, short))
+    untilted = so3_exp([0.0, 0.0, np.radians(-4.0)])          # and 4° short about Z
+
+    def seen(t: float, p, R) -> ControlInput:
+        return dataclasses.replace(_inp(t, p), tracker_rotation=R)
+
+    fb.step(seen(1.0, short, untilted))
     assert fb.dp[0] == pytest.approx(0.2, abs=1e-9)           # integrates while reachable
+    assert np.degrees(fb.dw[2]) == pytest.approx(2.0, abs=1e-6)
     at_limit["now"] = True
     for k in range(5):
-        fb.step(_inp(1.1 + 0.1 * k, short))
-    assert fb.dp[0] == pytest.approx(0.2, abs=1e-9)           # held: would only grow
+        fb.step(seen(1.1 + 0.1 * k, short, untilted))
+    assert np.degrees(fb.dw[2]) == pytest.approx(2.0, abs=1e-6)   # held: would only grow
+    assert fb.dp[0] == pytest.approx(6 * 0.2, abs=1e-9)       # goes on integrating
     assert fb.held_saturated == 5 and fb.describe()["tracker_held_saturated"] == 5
-    fb.step(_inp(2.0, REF.position + [0.2, 0, 0]))            # overshooting: it may shrink
-    assert fb.dp[0] == pytest.approx(0.1, abs=1e-9)
+    fb.step(seen(2.0, REF.position, so3_exp([0.0, 0.0, np.radians(2.0)])))   # overshooting:
+    assert np.degrees(fb.dw[2]) == pytest.approx(1.0, abs=1e-6)              # it may shrink
     at_limit["now"] = False
-    fb.step(_inp(2.1, short))
-    assert fb.dp[0] == pytest.approx(0.3, abs=1e-9)           # free again
+    fb.step(seen(2.1, REF.position, untilted))
+    assert np.degrees(fb.dw[2]) == pytest.approx(3.0, abs=1e-6)   # free again
 
 
 class Turning:

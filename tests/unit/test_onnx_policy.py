@@ -445,7 +445,7 @@ def test_a_loaded_models_hybrid_gates_its_feedback_as_configured(tmp_path: Path)
     assert hybrid.max_ref_rate_rad_s == pytest.approx(np.radians(10.0))
 
 
-def test_a_loaded_models_hybrid_holds_its_offset_while_the_model_is_at_the_bending_limit(
+def test_a_loaded_models_hybrid_holds_its_tilt_offset_while_the_model_is_at_the_bending_limit(
         tmp_path: Path) -> None:
     from daemon.controllers import load_learned
     runner = _Runner()
@@ -453,9 +453,12 @@ def test_a_loaded_models_hybrid_holds_its_offset_while_the_model_is_at_the_bendi
     _, name = load_learned(runner, CTX, path)      # 140000 -> 150000: 95°, scaled back
     hybrid = runner.controllers[name]
     history = at_rest([140000.0, 0, 0, 0, 0, 0])
-    for k in range(4):                             # the tip seen 1 mm off, every sample fresh
+    tilted = so3_exp([0.0, 0.0, np.radians(3.0)])
+    for k in range(4):                             # the tip seen 1 mm and 3° off, every sample fresh
         inp = dataclasses.replace(control_input(history, t=10.0 + k * PERIOD),
                                   tracker_position=np.array([1.0, 0.0, 0.0]),
-                                  tracker_rotation=np.eye(3), tracker_age_s=0.01)
+                                  tracker_rotation=tilted, tracker_age_s=0.01)
         hybrid.step(inp)
     assert hybrid.updates == 4 and hybrid.held_saturated == 3   # the first one, free, grew it
+    assert np.degrees(np.linalg.norm(hybrid.dw)) < 3.0 * hybrid.gain * 1.0001   # held since
+    assert np.linalg.norm(hybrid.dp) > 2.0 * hybrid.gain        # the position goes on
