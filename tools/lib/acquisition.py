@@ -10,11 +10,11 @@ interrupt, so what was recorded is never lost.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
 from collections import deque
-import dataclasses
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -140,6 +140,10 @@ def run_acquisition(client: ApiClient, motion_client: ApiClient, out: Path, *, d
         raise SystemExit(f"the robot must be ENABLED to acquire (state {status['state']})")
     ctx, dome = context_from_status(status)
     space = space or ExcitationSpace()
+    limit = float(status["safety"]["workspace"]["max_bend_deg"])
+    if space.max_bend_deg >= limit:
+        raise RuntimeError(f"the waypoints' bend {space.max_bend_deg:g}° is not below the "
+                           f"daemon's bending limit {limit:g}° (safety.max_bend_deg)")
     excitation = Excitation(ctx, dome, seed, space)
     sim = status.get("sim")
     twin_hash = client.call("sim.info").get("twin_params_hash", "") if sim else ""

@@ -4,9 +4,10 @@ Waypoints drawn either in a box of bending (per segment, any direction), rotatio
 translation, or, a fraction ``task_fraction`` of them, as tip poses (a point in the dome,
 or near one of ``focus_points``; the tool axis tilted ``min_tilt_deg``..``tilt_deg`` from +Y
 in any direction, a little roll) solved by the nominal inverse kinematics, so the poses the
-tasks and the operator use are covered densely, not only by chance; kept only when the nominal model puts the tip — at the waypoint and along the
-straight motor-space segment to it — inside the training dome (shrunk by a margin, since the
-real tip differs from the model). Durations are random too, but never so short that an axis
+tasks and the operator use are covered densely, not only by chance; kept only when the
+nominal model puts the tip — at the waypoint and along the straight motor-space segment to
+it — inside the training dome (shrunk by a margin, since the real tip differs from the
+model). Durations are random too, but never so short that an axis
 would need more than ``speed_fraction`` of its velocity limit on the min-jerk segment.
 Deterministic for a seed.
 
@@ -54,7 +55,8 @@ class ExcitationSpace:
     def __post_init__(self) -> None:
         """Refuse a space no waypoint can come from, before any motion."""
         if not 0.0 < self.max_bend_deg < 90.0:
-            raise ValueError("max_bend_deg must be in (0, 90): the bending limit faults at 90°")
+            raise ValueError("max_bend_deg must be in (0, 90): the bending limit (90° by "
+                             "default) faults past it")
         if not 0.0 <= self.min_tilt_deg <= self.tilt_deg < 90.0:
             raise ValueError("need 0 <= min_tilt_deg <= tilt_deg < 90")
         if not 0.0 <= self.task_fraction <= 1.0:
