@@ -32,11 +32,11 @@ from hal.axes import DriveAxis
 from hal.bus import corked
 from hal.cia402 import (SW_TARGET_REACHED, Cw, Goal, PpSetpoint, State, decode,
                         describe_statusword, likely_cause)
-from safety.estop import GUARD_STOP_REASON, SEND_LOCK_WAIT_S, EstopLatch, StopPath
+from safety.estop import GUARD_STOP_REASON, EstopLatch, StopPath
 from safety.limits import FAULT_AFTER as LIMIT_FAULT_AFTER
 from safety.limits import AxisLimiter
 from safety.liveness import Liveness
-from safety.stopguard import GuardShared
+from safety.stopguard import SEND_LOCK_WAIT_S, GuardShared
 from safety.workspace import KINEMATIC_AXES, BendingLimit
 
 log = structlog.get_logger(__name__)

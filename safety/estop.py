@@ -24,12 +24,10 @@ import structlog
 from daemon.realtime import request_fifo
 from safety.guardlink import GuardGone, GuardLink
 from safety.pendant import CounterStore, Kind, Verifier
-from safety.stopguard import GuardStop
+from safety.stopguard import OVERTAKE_WAIT_S, SEND_LOCK_WAIT_S, GuardStop  # one timing for both stop paths
 
 log = structlog.get_logger(__name__)
 
-SEND_LOCK_WAIT_S = 0.002   # the stop path waits this long for a cycle mid-send, then goes on
-OVERTAKE_WAIT_S = 0.05     # and this long more, to send again after the cycle's frames
 GUARD_STOP_REASON = "pendant STOP (stop guard)"
 
 

@@ -17,7 +17,7 @@ import canopen
 import structlog
 
 from daemon.config import AxisConfig, Config, twin_params_path
-from daemon.realtime import request_fifo, request_fifo_for_readers
+from daemon.realtime import request_fifo_for, request_fifo_for_readers
 from controllers.kinematics import KINEMATIC_AXES
 from hal.bus import CorkingSocketcandBus, corked
 from hal.sim.hub import LOOPBACK_HOST
@@ -151,8 +151,6 @@ class Simulator:
         self.true_tip: tuple[list[float], list[float]] | None = None
         self.tracked_tip: tuple[Any, Any] | None = None
         self.realtime = False           # the bus reader and the clock both under FIFO
-        self._clock_fifo = False
-        self._clock_asked = threading.Event()   # the clock thread asked for FIFO itself
 
     def start(self) -> None:
         self._transport.connect(self.network)
@@ -160,14 +158,13 @@ class Simulator:
             self.drives[axis.node_id] = SimDrive(self.network, axis.node_id,
                                                  self._motor_for(axis), self.lock)
         self._stop.clear()
-        self._clock_asked.clear()
         self._clock_thread = threading.Thread(target=self._run_clock, name="sim-drive-clock",
                                               daemon=True)
         self._clock_thread.start()
-        self.realtime = self._request_realtime()
+        self.realtime = self._request_realtime(self._clock_thread)
         log.info("sim.started", drives=sorted(self.drives), realtime=self.realtime)
 
-    def _request_realtime(self) -> bool:
+    def _request_realtime(self, clock: threading.Thread) -> bool:
         """Hardware drives answer a SYNC whatever the host runs; these answer from a Python
         thread, which a busy machine would leave waiting for a core (and their clock, which
         holds the drives' lock, likewise), so a benchmark would measure the simulator. Under
@@ -176,7 +173,8 @@ class Simulator:
         if priority <= 0:
             return False
         readers = request_fifo_for_readers(self.network.notifier, priority, "sim-drives")
-        return readers and self._clock_asked.wait(1.0) and self._clock_fifo
+        return readers and priority > 1 and request_fifo_for(clock, priority - 1,
+                                                              "sim-drive-clock")
 
     def stop(self) -> None:
         self._stop.set()
@@ -196,9 +194,6 @@ class Simulator:
     def _run_clock(self) -> None:
         """The drives' own control loop: it runs whether or not the master sends SYNC.
         The twin (the mechanics on the sliders) is stepped at ``sim.twin_rate_hz``."""
-        priority = self.config.sim.drives_realtime_priority
-        self._clock_fifo = priority > 1 and request_fifo(priority - 1, "sim-drive-clock")
-        self._clock_asked.set()
         last = last_twin = time.monotonic()
         next_t = last + self._tick_period
         twin_period = 1.0 / self.config.sim.twin_rate_hz

@@ -48,7 +48,8 @@ def test_waypoints_bent_as_far_as_the_daemons_bending_limit_are_refused_before_a
     assert np.isclose(context_from_status(status)[0].joint_limits.theta_max_deg, 80.0)
 
     class Client:
-        calls: list[str] = []
+        def __init__(self) -> None:
+            self.calls: list[str] = []
 
         def call(self, method: str, params=None, timeout=None):
             self.calls.append(method)
