@@ -184,6 +184,9 @@ class ControllersConfig:
     active: str = _spec("jacobian", doc="active at start: jacobian, jacobian_cl, mpc or a model")
     runner_hz: float = _spec(50.0, lo=1.0, hi=250.0, doc="the runner's tick; periods are rounded "
                              "to whole ticks")
+    runner_realtime_priority: int = _spec(0, lo=0, hi=99, doc="SCHED_FIFO priority of the "
+                                          "runner thread (refused: logged, normal priority); "
+                                          "0 = normal scheduling")
     jacobian_hz: float = _spec(50.0, lo=1.0, hi=250.0)
     mpc_hz: float = _spec(50.0, lo=1.0, hi=250.0)
     mpc_horizon: int = _spec(10, lo=1, hi=100)

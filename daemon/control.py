@@ -5,6 +5,10 @@ controller steps every ``round(period · runner_hz)`` ticks and its target is ha
 robot's setpoint stream, which the 250 Hz cycle interpolates and passes through every limit.
 The cycle never waits for a controller, and a controller that stops feeding the stream
 (hung inference) trips the stream's own deadline in the cycle: FAULT.
+Under SCHED_FIFO (``controllers.runner_realtime_priority``, below the cycle and its bus
+reader): at normal priority a loaded machine kept it off a core for more than that deadline
+(FAULT in the middle of a motion, docs/bench.md), and a runner preempted while it holds the
+interpreter lock stalls the cycle with it.
 
 * Swaps (``activate``) happen between two ticks: the new controller is reset from the
   measured history first (bumpless), then replaces the old one; no cycle is involved.
@@ -34,6 +38,7 @@ from controllers.drive_lag import DriveLagEstimator
 from controllers.kinematics import KINEMATIC_AXES, FloatArray, counts_to_joints, fk, pose_error
 from controllers.trajectory import CountsPath
 from daemon.config import ControllersConfig
+from daemon.realtime import request_fifo
 from daemon.robot import CommandError, Robot, RobotState
 
 log = structlog.get_logger(__name__)
@@ -124,6 +129,7 @@ class ControllerRunner:
         self.swap_errors: dict[str, str] = {}      # name -> why its last activation was refused
         self._late_steps: dict[str, int] = {}      # consecutive overrunning steps per controller
         self.last_tick: float | None = None
+        self.realtime = False                # granted SCHED_FIFO (set by the thread itself)
         self._lock = threading.Lock()
         self._pending_active: tuple[Controller, threading.Event] | None = None
         self._needs_reset = False            # a new motion: reset the active controller first
@@ -201,6 +207,7 @@ class ControllerRunner:
         return self._thread.is_alive()
 
     def _run(self) -> None:
+        self.realtime = request_fifo(self.cfg.runner_realtime_priority, "controller")
         deadline = time.monotonic()
         while not self._stop.is_set():
             deadline += self.tick_s
@@ -421,7 +428,8 @@ class ControllerRunner:
                 "controller": motion.controller, "steps": motion.steps, "error": motion.error},
             "fallbacks": list(self.fallbacks[-5:]),
             "runner": {"rate_hz": self.cfg.runner_hz, "ticks": self.ticks,
-                       "late_ticks": self.late_ticks, "alive": self.alive},
+                       "late_ticks": self.late_ticks, "alive": self.alive,
+                       "realtime": self.realtime},
             "drive_lag_s": None if lag is None else round(lag, 4),
             "geometry": self.ctx.geometry.to_dict(),
             "limits_counts": {"axes": list(KINEMATIC_AXES),

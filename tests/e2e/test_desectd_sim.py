@@ -363,8 +363,8 @@ def test_the_tracker_bench_accounts_for_every_frame_the_device_produced(daemon_s
 
 
 def test_the_realtime_threads_get_fifo_wherever_this_machine_allows_it(daemon_sim) -> None:
-    """The simulated bus and drives, the daemon's tracker, cycle, bus reader and stop threads
-    (sim.toml: 78, 77 and 76, 70, 75, 74, 80): granted exactly when a thread here may have SCHED_FIFO
+    """The simulated bus and drives, the daemon's tracker, cycle, bus reader, controller runner
+    and stop threads (sim.toml: 78, 77 and 76, 70, 75, 74, 73, 80): granted exactly when a thread here may have SCHED_FIFO
     at that priority."""
     import threading
 
@@ -384,6 +384,7 @@ def test_the_realtime_threads_get_fifo_wherever_this_machine_allows_it(daemon_si
     assert s["tracker"]["realtime"] is may_have_fifo(70)
     assert s["loop"]["realtime"] is may_have_fifo(75)
     assert s["loop"]["reader_realtime"] is may_have_fifo(74)
+    assert s["controller"]["runner"]["realtime"] is may_have_fifo(73)
     assert s["safety"]["estop"]["realtime"] is may_have_fifo(80)
 
 
