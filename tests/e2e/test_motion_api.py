@@ -121,3 +121,22 @@ def test_a_long_track_starts_at_its_first_point_not_one_preflight_later(enabled)
     assert seen is not None, f"the track did not start: {outcome}"
     assert seen - called > 0.5                  # the check took a while, else this shows nothing
     assert t0 >= seen - 0.3                     # the reference began with the motion
+
+
+def test_the_swap_bench_swaps_in_blocks_while_the_circle_runs(daemon_sim) -> None:
+    """tools/bench swap's real code path, small: ten swaps in one block, a control block as
+    long, through a fresh daemon; it ends on the controller the last swap named."""
+    from safety.pendant import load_key
+    from tests.e2e.conftest import KEY_FILE
+    from tools.lib.swapbench import run_swap_bench
+
+    with ApiClient(daemon_sim.socket) as client:
+        r = run_swap_bench(client, load_key(KEY_FILE), swaps=10, load=False)
+    assert r["swap_count"] == 10 and r["swap_controllers"] >= 3
+    assert r["swap_blocks_cycles"] > 0 and r["control_blocks_cycles"] > 0
+    assert r["swap_blocks_with_misses"] <= 1 and r["control_blocks_with_misses"] <= 1
+    assert r["swap_faults"] == 0 and r["swap_fallbacks"] == 0 and r["swap_motion_error"] is None
+    assert r["swap_all_while_driving"] == 1
+    names = [c["name"] for c in daemon_sim.call("controller.list")
+             if c["kind"] in ("jacobian", "mpc", "fnn", "lstm", "gru")]
+    assert daemon_sim.call("status")["controller"]["active"] == names[10 % len(names)]

@@ -1,38 +1,64 @@
 """Hot swaps under load: controller.activate while a controller drives the robot.
 
 With a slow circle being tracked and a CPU-bound thread in the daemon (``sim.load``), the
-active controller is swapped ``swaps`` times through the API. Reported: swaps done and how
-long each took, the cycle's missed deadlines and overruns during the swap phase, and the
-same over an equally long phase without swaps right before it (this VM misses deadlines by
-itself, docs/bench.md, so the comparison is what shows the swaps' own cost), limit
-violations and faults.
+active controller is swapped ``swaps`` times through the API, in blocks of ``SWAPS_PER_BLOCK``
+back to back. Each block of swaps is followed by a *control block* as long with no swap; the
+cycle's counters are read at each block's ends. Why alternate: this VM misses deadlines by
+itself (docs/bench.md) and how often drifts within minutes, so only blocks taken in turn
+under the same load show what the swaps themselves cost. Why blocks, not one window per
+swap: every counter read is a ``status`` call, which in sim mode also asks the simulator
+for the twin's truth, and reading twice per swap was itself a load that missed cycles.
+Reported: swaps done and how long each took, missed deadlines, overruns and late TPDOs in
+both kinds of block, the swap blocks' excess over the control blocks' rate, fallbacks,
+faults and whether the circle outlasted the blocks.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from typing import Any
+from functools import partial
+from typing import Any, Callable
 
 import numpy as np
 
 from daemon.client import ApiClient
 from tools.lib.daemonproc import ready_robot
 
+COUNTERS = ("cycles", "missed_deadlines", "overruns", "tpdo_late_cycles")
+SWAPS_PER_BLOCK = 10
+SECONDS_PER_SWAP = 0.25            # the circle's period per swap: it outlasts the blocks
 
-def _loop(client: ApiClient) -> tuple[int, int, int, int]:
+
+def _loop(client: ApiClient) -> np.ndarray:
     loop = client.call("status")["loop"]
-    return loop["cycles"], loop["missed_deadlines"], loop["overruns"], loop["tpdo_late_cycles"]
+    return np.array([loop[k] for k in COUNTERS])
+
+
+def _window(client: ApiClient, action: Callable[[], None]) -> np.ndarray:
+    """The cycle's counters over ``action``: (cycles, missed, overruns, TPDO late)."""
+    before = _loop(client)
+    action()
+    return _loop(client) - before
+
+
+def _totals(prefix: str, windows: list[np.ndarray]) -> dict[str, int]:
+    total = np.sum(windows, axis=0)
+    out = {f"{prefix}_{k}": int(v) for k, v in zip(COUNTERS, total)}
+    out[f"{prefix}_with_misses"] = sum(1 for w in windows if w[1] > 0)
+    return out
 
 
 def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: bool = True
                    ) -> dict[str, Any]:
+    if swaps < 1:
+        raise SystemExit("--swaps must be at least 1")
     ready_robot(client, key)
     names = [c["name"] for c in client.call("controller.list")
              if c["kind"] in ("jacobian", "mpc", "fnn", "lstm", "gru")]
     client.call("controller.activate", {"name": "jacobian"})
     client.call("move_to", {"pose": {"position": [0.0, 10.0, 0.0]}, "duration_s": 3.0})
-    period = 4.0 + swaps * 0.25                 # long enough for both phases
+    period = 4.0 + swaps * SECONDS_PER_SWAP
     tracker = threading.Thread(target=lambda: client_track(client.path, period), daemon=True)
     tracker.start()
     if load:
@@ -43,39 +69,43 @@ def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: bool 
             break
     else:
         raise SystemExit("the circle did not start: " + str(client.call("status")["faults"]))
-    phase_s = swaps * 0.1
-    c0 = _loop(client)
-    t_end = time.monotonic() + phase_s
-    while time.monotonic() < t_end:            # the same phase length, no swaps
-        client.call("status")
-    c1 = _loop(client)
-    took = []
-    for i in range(swaps):
+    took: list[float] = []
+    swapped: list[np.ndarray] = []
+    control: list[np.ndarray] = []
+    targets = [names[(i + 1) % len(names)] for i in range(swaps)]
+
+    def swap_block(block: list[str]) -> None:
+        for name in block:
+            t0 = time.monotonic()
+            client.call("controller.activate", {"name": name})
+            took.append(time.monotonic() - t0)
+
+    for first in range(0, swaps, SWAPS_PER_BLOCK):
+        block = targets[first:first + SWAPS_PER_BLOCK]
         t0 = time.monotonic()
-        client.call("controller.activate", {"name": names[(i + 1) % len(names)]})
-        took.append(time.monotonic() - t0)
-    c2 = _loop(client)
+        swapped.append(_window(client, partial(swap_block, block)))
+        control.append(_window(client, partial(time.sleep, time.monotonic() - t0)))
     status = client.call("status")
+    still_driving = bool(status["controller"]["motion"] and status["controller"]["motion"]["running"])
     tracker.join(period + 10.0)
     final = client.call("status")
-    return {
+    results: dict[str, Any] = {
         "swap_count": swaps, "swap_controllers": len(names),
         "swap_api_p50_ms": float(np.percentile(took, 50) * 1e3),
         "swap_api_max_ms": float(np.max(took) * 1e3),
-        "swap_phase_cycles": c2[0] - c1[0],
-        "swap_phase_missed_deadlines": c2[1] - c1[1],
-        "swap_phase_overruns": c2[2] - c1[2],
-        "swap_phase_tpdo_late_cycles": c2[3] - c1[3],
-        "baseline_phase_cycles": c1[0] - c0[0],
-        "baseline_phase_missed_deadlines": c1[1] - c0[1],
-        "baseline_phase_overruns": c1[2] - c0[2],
-        "baseline_phase_tpdo_late_cycles": c1[3] - c0[3],
+        **_totals("swap_blocks", swapped), **_totals("control_blocks", control)}
+    rate = results["control_blocks_missed_deadlines"] / max(results["control_blocks_cycles"], 1)
+    results["swap_excess_missed_deadlines"] = round(
+        results["swap_blocks_missed_deadlines"] - rate * results["swap_blocks_cycles"], 1)
+    results.update({
         "swap_fallbacks": len(status["controller"]["fallbacks"]),
         "swap_faults": len(final["faults"]),
         "swap_fault_messages": [f["message"] for f in final["faults"]],
         "swap_motion_error": (final["controller"]["motion"] or {}).get("error"),
         "swap_under_load": int(load),
-    }
+        "swap_all_while_driving": int(still_driving),   # the circle outlasted the blocks
+    })
+    return results
 
 
 def client_track(path: str, period: float) -> None:
