@@ -364,8 +364,8 @@ def test_the_tracker_bench_accounts_for_every_frame_the_device_produced(daemon_s
 
 def test_the_realtime_threads_get_fifo_wherever_this_machine_allows_it(daemon_sim) -> None:
     """The simulated bus and drives, the daemon's tracker, cycle, bus reader, controller runner
-    and stop threads (sim.toml: 78, 77 and 76, 70, 75, 74, 73, 80): granted exactly when a thread here may have SCHED_FIFO
-    at that priority."""
+    and stop threads (sim.toml: 78, 77 and 76, 70, 75, 74, 73, 80): granted exactly when a
+    thread here may have SCHED_FIFO at that priority."""
     import threading
 
     from daemon.realtime import request_fifo
