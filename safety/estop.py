@@ -24,7 +24,7 @@ import structlog
 from daemon.realtime import request_fifo
 from safety.guardlink import GuardGone, GuardLink
 from safety.pendant import CounterStore, Kind, Verifier
-from safety.stopguard import OVERTAKE_WAIT_S, SEND_LOCK_WAIT_S, GuardStop  # one timing for both stop paths
+from safety.stopguard import OVERTAKE_WAIT_S, SEND_LOCK_WAIT_S, GuardStop   # both stop paths
 
 log = structlog.get_logger(__name__)
 

@@ -86,7 +86,8 @@ def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: bool 
         swapped.append(_window(client, partial(swap_block, block)))
         control.append(_window(client, partial(time.sleep, time.monotonic() - t0)))
     status = client.call("status")
-    still_driving = bool(status["controller"]["motion"] and status["controller"]["motion"]["running"])
+    motion = status["controller"]["motion"]
+    still_driving = bool(motion and motion["running"])
     tracker.join(period + 10.0)
     final = client.call("status")
     results: dict[str, Any] = {
