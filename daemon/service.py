@@ -34,21 +34,22 @@ from daemon.telemetry_schema import MODELS_METADATA
 from daemon.telemetry_sources import (CycleSources, models_metadata, recording_metadata,
                                       start_telemetry)
 from daemon.control import ControllerRunner
+from daemon.cpuload import burn_cpu
 from daemon.controllers import FEEDBACK_KINDS, builtin_controllers, load_models_dir
 from daemon.motion_api import ERR_MOTION, MotionApi
 from daemon.path_check import PathChecker
 from daemon.cycle import BusSyncClock, CycleThread
+from daemon.drivebus import connect_bus, make_drives
 from daemon.memory import trim_heap
 from daemon.notify import SystemdNotifier
-from daemon.realtime import request_fifo_for_readers
 from daemon.robot import CommandError, Robot, RobotState
 from daemon.simlink import SimLink
 from controllers.kinematics import KINEMATIC_AXES, RobotGeometry, counts_to_joints, fk
 from daemon.tracker import Tracker
 from safety.redundancy import Redundancy
 from hal.registration import Registration
-from hal.axes import DriveAxis, bring_up
-from hal.bus import bus_kwargs, open_bus
+from hal.axes import bring_up
+from hal.bus import bus_kwargs
 from hal.emcy import describe_emcy
 from safety.blackbox import BlackBox
 from safety.estop import PendantListener
@@ -66,14 +67,6 @@ ERR_NOT_SIM = -32004      # sim.* outside sim mode
 ERR_TIMEOUT = -32005      # the robot did not get there in time
 BLACKBOX_DELAY_S = 0.5      # after a latch, so the dump also shows the reaction
 SWITCH_INTERVAL_S = 0.0001  # GIL hand-over: keeps the cycle thread's wake-ups on time
-
-
-def _burn_cpu(seconds: float) -> None:
-    end = time.monotonic() + seconds
-    x = 0
-    while time.monotonic() < end:
-        for i in range(1000):
-            x += i * i
 
 
 def state_directory() -> Path:
@@ -157,11 +150,8 @@ class Daemon:
         self._loop = asyncio.get_running_loop()
         self._change = self._loop.create_future()
         port = self.sim.endpoint["can_endpoint"]["port"] if self.sim else None
-        self.network.bus = open_bus(self.config.bus, port)
-        self.network.connect()
-        self.reader_realtime = self._bus_reader_fifo()
-        drives = [DriveAxis(self.network, a, self.config.drives, self.config.bus,
-                            self.config.cycle_period_s) for a in self.config.axes]
+        self.reader_realtime = connect_bus(self.network, self.config, port)
+        drives = make_drives(self.config, self.network)
         self.calibration = calibration.load(self._calibration_path(),
                                             [a.name for a in self.config.axes])
         for drive in drives:
@@ -227,12 +217,6 @@ class Daemon:
             task.cancel()
         await self.shutdown()
         return self._exit_code
-
-    def _bus_reader_fifo(self) -> bool:
-        """python-can's reader thread hands the cycle its TPDOs: under FIFO just below the
-        cycle, it is not left behind a CPU-bound thread when the answer to a SYNC comes."""
-        return request_fifo_for_readers(self.network.notifier,
-                                        self.config.bus.reader_realtime_priority, "bus-reader")
 
     async def _start_stop_guard(self, sim_port: int | None) -> None:
         """The pendant's STOP answered out of this process's interpreter lock
@@ -699,7 +683,7 @@ class Daemon:
         seconds = require(params, "seconds", float)
         if not 0.0 < seconds <= 600.0:
             raise invalid_params("seconds must be in (0, 600]")
-        threading.Thread(target=_burn_cpu, args=(seconds,), name="sim-load", daemon=True).start()
+        threading.Thread(target=burn_cpu, args=(seconds,), name="sim-load", daemon=True).start()
         return {"seconds": seconds}
 
     async def _api_reset_stats(self, params: Any) -> dict[str, Any]:
