@@ -27,6 +27,19 @@ def motion_timeout(duration_s: float) -> float:
     return 1.5 * duration_s + 20.0
 
 
+def status_until(client: Any, predicate: Callable[[dict[str, Any]], bool],
+                 timeout_s: float = 20.0) -> dict[str, Any]:
+    """``status`` again and again (each a round trip, so no sleep) until ``predicate`` holds
+    or ``timeout_s`` has passed; the last status, for the caller to check. Bounded by time,
+    not by a count of calls: a count shrinks as a wait whenever ``status`` gets faster (it
+    did, 5x, when the simulator's truth stopped costing a round trip to the bus)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        status = client.call("status")
+        if predicate(status) or time.monotonic() > deadline:
+            return status
+
+
 class ApiError(Exception):
     """The daemon answered with a JSON-RPC error."""
 

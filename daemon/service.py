@@ -586,10 +586,10 @@ class Daemon:
         status = self._status()
         if self.sim is not None:         # the twin's truth, from the simulator (sim mode only)
             try:
-                info = await asyncio.wait_for(self.sim.info(), 0.5)
-                status["sim"]["true_tip_pose"] = info.get("true_tip_pose")
+                truth = await asyncio.wait_for(self.sim.truth(), 0.5)
+                status["sim"]["true_tip_pose"] = truth["true_tip_pose"]
             except (asyncio.TimeoutError, OSError, RpcError) as exc:
-                log.warning("sim.info_failed", error=str(exc))
+                log.warning("sim.truth_failed", error=str(exc))
         return status
 
     def _robot(self) -> Robot:

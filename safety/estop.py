@@ -229,11 +229,11 @@ class PendantListener:
     def _handle(self, data: bytes, guard_stop: GuardStop | None = None) -> None:
         verdict = self._verifier.check(data)
         if verdict.kind is Kind.STOP:
-            self.stats["stop"] += 1
             if guard_stop is None:
                 self._stop_path.stop("pendant STOP")
             else:
                 self._stop_path.after_guard(guard_stop)
+            self.stats["stop"] += 1          # after: a reader that sees it sees the stop's record
             return
         if verdict.kind is Kind.REJECTED:
             assert verdict.reason is not None

@@ -78,6 +78,7 @@ class SimService:
         self.api.register("sim.fault", self._fault)
         self.api.register("sim.clear", self._clear)
         self.api.register("sim.info", self._info)
+        self.api.register("sim.truth", self._truth)
         await self.api.start()
         return {"event": "sim.ready", "pid": os.getpid(),
                 "can_endpoint": {"host": "127.0.0.1", "port": self.hub.port, "channel": channel},
@@ -135,6 +136,13 @@ class SimService:
             self.aurora.replug()
         await asyncio.to_thread(self.sim.clear)
         return {"cleared": True}
+
+    async def _truth(self, params: Any) -> dict[str, Any]:
+        """Only the twin's tip: what the daemon's ``status`` carries. Unlike ``sim.info`` it
+        takes no lock and asks the bus process nothing, so a client polling ``status``
+        costs the simulator little."""
+        assert self.sim is not None
+        return {"true_tip_pose": self.sim.true_tip_pose()}
 
     async def _info(self, params: Any) -> dict[str, Any]:
         assert self.sim is not None and self.hub is not None

@@ -261,14 +261,18 @@ class Simulator:
         self.faults.clear()
         log.info("sim.faults_cleared")
 
+    def true_tip_pose(self) -> dict[str, Any] | None:
+        """The twin's tip as the drive clock last computed it (one tuple, set whole)."""
+        tip = self.true_tip
+        return None if tip is None else {"position": tip[0], "quaternion": tip[1]}
+
     def info(self) -> dict[str, Any]:
         dropped = self._transport.frames_dropped()     # may ask another process: unlocked
         with self.lock:
             return {
                 "faults": list(self.faults),
                 "frames_dropped": dropped,
-                "true_tip_pose": None if self.true_tip is None else {
-                    "position": self.true_tip[0], "quaternion": self.true_tip[1]},
+                "true_tip_pose": self.true_tip_pose(),
                 "twin_params_hash": self.twin.params_hash(),
                 "drives_realtime": self.realtime,
                 "drives": {nid: {"position": d.motor.position, "velocity": d.motor.velocity,

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from daemon.client import ApiClient, wait_for_daemon
+from daemon.client import ApiClient, status_until, wait_for_daemon
 from safety.pendant import PendantClient, load_key
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -86,10 +86,9 @@ def arm(daemon: DaemonProc) -> None:
     before = daemon.call("status")["safety"]["estop"]["arms"]
     pendant.arm()
     pendant.close()
-    for _ in range(500):
-        if daemon.call("status")["safety"]["estop"]["arms"] > before:
-            return
-    raise AssertionError("the daemon never saw the ARM!")
+    if status_until(daemon, lambda s: s["safety"]["estop"]["arms"] > before
+                    )["safety"]["estop"]["arms"] == before:
+        raise AssertionError("the daemon never saw the ARM!")
 
 
 @pytest.fixture

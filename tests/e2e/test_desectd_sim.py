@@ -12,6 +12,7 @@ import time
 import pytest
 
 from daemon.client import ApiClient, ApiError
+from daemon.client import status_until
 from tests.e2e.conftest import ROOT, arm, log_events, sim_config, start_daemon
 
 
@@ -114,10 +115,8 @@ def _jog_faulted_under_way(daemon_sim) -> dict:
     start = daemon_sim.call("status")["axes"][5]["position_counts"]
     mover = threading.Thread(target=jog)
     mover.start()
-    for _ in range(5000):                             # until the slider is under way
-        axis = daemon_sim.call("status")["axes"][5]
-        if abs(axis["position_counts"] - start) > 20000:
-            break
+    status_until(daemon_sim,                          # until the slider is under way
+                 lambda s: abs(s["axes"][5]["position_counts"] - start) > 20000)
     daemon_sim.call("sim.fault", {"kind": "drive_fault", "node": 6})
     mover.join(60.0)
     outcome["travel"] = daemon_sim.call("status")["axes"][5]["position_counts"] - start
@@ -150,25 +149,14 @@ def test_drive_fault_through_the_api(daemon_sim) -> None:
     daemon_sim.call("enable")
     daemon_sim.call("sim.fault", {"kind": "drive_fault", "node": 2})
     client = daemon_sim.client
-    faults = []
-    for _ in range(100):
-        s = client.call("status")
-        if s["state"] == "FAULT":
-            faults = s["faults"]
-            break
-        client.call("subscribe")                      # a round trip, then look again
-    assert any(f["code"] == "drive_fault" and "node 2" in f["message"] for f in faults)
-    info = None
-    for _ in range(200):                              # 0x1001/0x603F come by SDO afterwards
-        info = client.call("status")["axes"][1]["fault_info"]
-        if info:
-            break
+    s = status_until(client, lambda s: s["state"] == "FAULT")
+    assert any(f["code"] == "drive_fault" and "node 2" in f["message"] for f in s["faults"])
+    info = status_until(client,                       # 0x1001/0x603F come by SDO afterwards
+                        lambda s: bool(s["axes"][1]["fault_info"]))["axes"][1]["fault_info"]
     assert info["error_code"] == 0x2310 and info["error_register"] & 0x02   # current bit
-    dump = None
-    for _ in range(500):                              # the black box follows 0.5 s later
-        dump = client.call("status")["safety"]["blackbox"]["last_dump"]
-        if dump:
-            break
+    dump = status_until(client,                       # the black box follows 0.5 s later
+                        lambda s: bool(s["safety"]["blackbox"]["last_dump"])
+                        )["safety"]["blackbox"]["last_dump"]
     import numpy as np
     rows = np.load(dump)["rows"]
     assert (np.diff(rows["cycle"]) > 0).all()         # oldest first, no gaps in order
@@ -224,9 +212,7 @@ def test_udp_stop_under_an_api_flood_and_no_replay_after_restart(workdir) -> Non
         pendant = PendantClient("127.0.0.1", port, key)
         counter = pendant.arm()
         recorded = sign(ARM, counter, key)            # an eavesdropper keeps this one
-        for _ in range(500):
-            if d.call("status")["safety"]["estop"]["armed"]:
-                break
+        status_until(d, lambda s: s["safety"]["estop"]["armed"])
         d.call("reset")
         d.call("enable")
         flooding = threading.Event()
@@ -242,12 +228,7 @@ def test_udp_stop_under_an_api_flood_and_no_replay_after_restart(workdir) -> Non
             t.start()
         try:
             pendant.stop()
-            state = None
-            for _ in range(2000):
-                state = d.call("status")["state"]
-                if state == "ESTOP":
-                    break
-            assert state == "ESTOP"
+            assert status_until(d, lambda s: s["state"] == "ESTOP")["state"] == "ESTOP"
         finally:
             flooding.clear()
             for t in floods:
@@ -262,10 +243,7 @@ def test_udp_stop_under_an_api_flood_and_no_replay_after_restart(workdir) -> Non
         replayer = PendantClient("127.0.0.1", port, key)
         replayer._sock.sendto(recorded, ("127.0.0.1", port))
         replayer.stop()                                # a STOP after it, to know it was read
-        for _ in range(2000):
-            est = d.call("status")["safety"]["estop"]
-            if est["stops"] >= 1:
-                break
+        est = status_until(d, lambda s: s["safety"]["estop"]["stops"] >= 1)["safety"]["estop"]
         assert est["rejected"].get("replayed") == 1 and est["arms"] == 0
         assert est["armed"] is False
         with pytest.raises(ApiError, match="ARM!"):
@@ -274,12 +252,10 @@ def test_udp_stop_under_an_api_flood_and_no_replay_after_restart(workdir) -> Non
         assert d.stop() == 0
 
 
-def _estop_until(d, predicate, tries: int = 2000) -> dict:
-    for _ in range(tries):                            # each status is a round trip
-        est = d.call("status")["safety"]["estop"]
-        if predicate(est):
-            return est
-    raise AssertionError(est)
+def _estop_until(d, predicate) -> dict:
+    est = status_until(d, lambda s: predicate(s["safety"]["estop"]))["safety"]["estop"]
+    assert predicate(est), est
+    return est
 
 
 def test_the_stop_guard_answers_stop_and_its_death_latches_and_hands_back_the_pendant(
@@ -337,12 +313,10 @@ def test_the_estop_bench_splits_every_stop_into_its_way_there_the_daemons_part_a
     assert out["estop_idle_by_guard"] == 1            # sim.toml: the stop guard made them
 
 
-def _tracker(d, predicate, tries: int = 3000):
-    for _ in range(tries):                            # each status is a round trip
-        s = d.call("status")
-        if predicate(s):
-            return s
-    raise AssertionError(s["tracker"])
+def _tracker(d, predicate):
+    s = status_until(d, predicate)
+    assert predicate(s), s["tracker"]
+    return s
 
 
 def test_the_tracker_bench_accounts_for_every_frame_the_device_produced(daemon_sim) -> None:

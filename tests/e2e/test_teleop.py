@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
-from daemon.client import ApiError
+from daemon.client import ApiError, status_until
 
 PUSH = [{"op": "hold", "duration_s": 0.3},
         {"op": "reach", "position": [-20.0, 0.0, 20.0], "duration_s": 2.5},
@@ -17,12 +15,9 @@ PUSH = [{"op": "hold", "duration_s": 0.3},
 
 
 def _wait(d, predicate, timeout=40.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        status = d.call("status")
-        if predicate(status):
-            return status
-    raise AssertionError(f"condition not met; teleop: {status['teleop']}")
+    status = status_until(d, predicate, timeout)
+    assert predicate(status), f"condition not met; teleop: {status['teleop']}"
+    return status
 
 
 def test_the_master_moves_the_tip_scaled_and_clutch_freezes_it(enabled) -> None:
@@ -33,7 +28,7 @@ def test_the_master_moves_the_tip_scaled_and_clutch_freezes_it(enabled) -> None:
     assert "haptic" in d.call("status")["safety"]["liveness"]
     p0 = np.array(_wait(d, lambda s: s["teleop"]["desired"] is not None)
                   ["teleop"]["desired"]["position"])
-    engaged = _wait(d, lambda s: s["teleop"]["engaged"])
+    _wait(d, lambda s: s["teleop"]["engaged"])
     with pytest.raises(ApiError) as err:                  # not while engaged
         d.call("teleop.scale", {"scale": 0.5})
     assert err.value.code == -32001

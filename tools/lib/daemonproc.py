@@ -12,7 +12,7 @@ import sys
 import tempfile
 from collections.abc import Callable, Iterator
 
-from daemon.client import ApiClient, wait_for_daemon
+from daemon.client import ApiClient, status_until, wait_for_daemon
 from safety.pendant import PendantClient
 from tools.lib.toolenv import ROOT
 
@@ -87,10 +87,8 @@ def release_pendant(client: ApiClient, key: bytes | None) -> None:
     pendant = PendantClient("127.0.0.1", estop["port"], key)
     pendant.arm()
     pendant.close()
-    for _ in range(1000):
-        if client.call("status")["safety"]["estop"]["armed"]:
-            return
-    raise SystemExit("the daemon did not take the ARM!: wrong key?")
+    if not status_until(client, lambda s: s["safety"]["estop"]["armed"])["safety"]["estop"]["armed"]:
+        raise SystemExit("the daemon did not take the ARM!: wrong key?")
 
 
 #: More of the cycle's deadlines missed than this and a tool warns (sim: the machine is

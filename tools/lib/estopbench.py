@@ -27,7 +27,7 @@ from typing import Any
 import can
 import numpy as np
 
-from daemon.client import ApiClient, ApiError
+from daemon.client import ApiClient, ApiError, status_until
 from daemon.realtime import request_fifo
 from safety.pendant import PendantClient
 from tools.lib.daemonproc import release_pendant
@@ -148,14 +148,16 @@ def _last_stop_by(client: ApiClient) -> str | None:
     return client.call("status")["safety"]["estop"]["last_stop_by"]
 
 
-def _record_of_stop_after(client: ApiClient, t0: float, tries: int = 100) -> dict[str, Any]:
+def _record_of_stop_after(client: ApiClient, t0: float) -> dict[str, Any]:
     """status.safety.estop once it records a stop begun after ``t0``: the frames can reach
     the observer before the stop thread has written down its times."""
-    for _ in range(tries):                           # each a round trip to the daemon
-        estop = client.call("status")["safety"]["estop"]
-        if estop["last_stop_at_s"] is not None and estop["last_stop_at_s"] >= t0:
-            return estop
-    raise RuntimeError("the daemon never recorded the stop the bus showed")
+    def recorded(status: dict[str, Any]) -> bool:
+        at = status["safety"]["estop"]["last_stop_at_s"]
+        return at is not None and at >= t0
+    status = status_until(client, recorded, timeout_s=5.0)
+    if not recorded(status):
+        raise RuntimeError("the daemon never recorded the stop the bus showed")
+    return status["safety"]["estop"]
 
 
 def _split(estop: dict[str, Any], t0: float, t1: float, parts: dict[str, list[float]]

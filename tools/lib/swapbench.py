@@ -22,12 +22,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-from daemon.client import ApiClient
+from daemon.client import ApiClient, status_until
 from tools.lib.daemonproc import ready_robot
 
 COUNTERS = ("cycles", "missed_deadlines", "overruns", "tpdo_late_cycles")
 SWAPS_PER_BLOCK = 10
 SECONDS_PER_SWAP = 0.25            # the circle's period per swap: it outlasts the blocks
+CIRCLE_START_WAIT_S = 30.0         # the daemon checks the circle's path before it starts it
 
 
 def _loop(client: ApiClient) -> np.ndarray:
@@ -63,12 +64,12 @@ def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: bool 
     tracker.start()
     if load:
         client.call("sim.load", {"seconds": period})
-    for _ in range(1000):
-        motion = client.call("status")["controller"]["motion"]
-        if motion and motion["running"]:
-            break
-    else:
-        raise SystemExit("the circle did not start: " + str(client.call("status")["faults"]))
+    def running(status: dict[str, Any]) -> bool:
+        motion = status["controller"]["motion"]
+        return bool(motion and motion["running"])
+    status = status_until(client, running, timeout_s=CIRCLE_START_WAIT_S)
+    if not running(status):
+        raise SystemExit("the circle did not start: " + str(status["faults"]))
     took: list[float] = []
     swapped: list[np.ndarray] = []
     control: list[np.ndarray] = []
