@@ -279,6 +279,7 @@ class ControllerRunner:
                 self.swap_errors[controller.name] = str(exc)
                 log.warning("controller.swap_refused", name=controller.name, error=str(exc))
                 done.set()
+                self._on_change()           # the API waits for it on change signals only
                 return
             motion.controller = controller.name
         old = self.active

@@ -13,7 +13,7 @@ import math
 import time
 from functools import partial
 from pathlib import Path
-from typing import Any, Awaitable, Callable
+from typing import Any, Awaitable, Callable, Protocol
 
 import numpy as np
 
@@ -38,7 +38,15 @@ LEAD_S = 0.04              # a motion starts this long after the request (a tick
 MAX_DURATION_S = 600.0
 TRACKER_GRACE_S = 0.5      # an outcome waits this long for a valid frame (a dropout, a late one)
 
-Waiter = Callable[[Callable[[], bool], float], Awaitable[bool]]
+
+class Waiter(Protocol):
+    """The daemon's wait (service.Daemon._wait): ``signaled`` waits re-check on change
+    signals only."""
+
+    def __call__(self, predicate: Callable[[], bool], timeout: float,
+                 signaled: bool = False) -> Awaitable[bool]: ...
+
+
 PathCheck = Callable[..., Preflight]     # check_reference's signature (daemon.path_check)
 
 
@@ -121,7 +129,7 @@ class MotionApi:
             self.runner.start_motion(motion)
         except CommandError as exc:
             raise app_error(ERR_STATE, str(exc)) from None
-        if not await self._wait(motion.done.is_set, timeout_s):
+        if not await self._wait(motion.done.is_set, timeout_s, signaled=True):
             self.runner.cancel("timed out")
             raise app_error(ERR_TIMEOUT, f"{motion.label} did not finish within {timeout_s:.1f} s")
         if motion.error is not None:
@@ -287,7 +295,7 @@ class MotionApi:
             done = self.runner.request_activate(name)
         except KeyError as exc:
             raise invalid_params(str(exc.args[0])) from None
-        if not await self._wait(done.is_set, 2.0):
+        if not await self._wait(done.is_set, 2.0, signaled=True):
             raise app_error(ERR_TIMEOUT, f"the swap to {name} did not happen within 2 s")
         refused = self.runner.swap_errors.get(name)
         if refused is not None:

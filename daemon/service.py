@@ -26,6 +26,7 @@ from daemon import calibration
 from daemon.api import ApiServer, RpcError, app_error, invalid_params, require
 from daemon.calibration import Calibration
 from daemon.calibration_api import CalibrationApi
+from daemon.changes import ChangeSignal
 from daemon.config import Config
 from daemon.live import LiveView
 from daemon.telemetry import Recorder
@@ -135,7 +136,7 @@ class Daemon:
         self.live: LiveView | None = None
         self._run_dir: tempfile.TemporaryDirectory[str] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._change: asyncio.Future[None] | None = None
+        self._changes: ChangeSignal | None = None
         self._stop = asyncio.Event()
         self._subscribers: set[Any] = set()
         self._last_watchdog = 0.0
@@ -148,7 +149,7 @@ class Daemon:
     async def start(self) -> None:
         """Connect, bring the drives up, start the cycle and the API."""
         self._loop = asyncio.get_running_loop()
-        self._change = self._loop.create_future()
+        self._changes = ChangeSignal(self._loop)
         port = self.sim.endpoint["can_endpoint"]["port"] if self.sim else None
         self.reader_realtime = connect_bus(self.network, self.config, port)
         drives = make_drives(self.config, self.network)
@@ -321,8 +322,8 @@ class Daemon:
     # ----------------------------------------------------------------------- threads → loop
     def _signal_change(self) -> None:
         """Called from the cycle/API threads; wakes waiters and subscribers in the loop."""
-        if self._loop is not None and not self._loop.is_closed():
-            self._loop.call_soon_threadsafe(self._broadcast_change)
+        if self._changes is not None:
+            self._changes.signal()
             state = self.robot.state.value if self.robot else "?"
             self.notifier.status(f"state {state}")
 
@@ -395,18 +396,9 @@ class Daemon:
         log.warning("blackbox.dumped", path=str(path), reason=reason)
         self._signal_change()
 
-    def _broadcast_change(self) -> None:
-        """Resolve the present change future and arm a new one: every waiter wakes."""
-        assert self._loop is not None and self._change is not None
-        done, self._change = self._change, self._loop.create_future()
-        done.set_result(None)
-
     async def _next_change(self, timeout: float) -> None:
-        assert self._change is not None
-        try:
-            await asyncio.wait_for(asyncio.shield(self._change), timeout)
-        except asyncio.TimeoutError:
-            pass
+        assert self._changes is not None
+        await self._changes.next(timeout)
 
     def _feed_watchdog(self) -> None:
         interval = self.notifier.watchdog_interval_s
@@ -415,15 +407,13 @@ class Daemon:
             self._last_watchdog = now
             self.notifier.watchdog()
 
-    async def _wait(self, predicate: Any, timeout: float) -> bool:
-        """Wait for ``predicate()`` re-checked on every state change and every cycle period."""
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return False
-            await self._next_change(min(left, self.config.cycle_period_s * 2))
-        return True
+    async def _wait(self, predicate: Any, timeout: float, signaled: bool = False) -> bool:
+        """Wait for ``predicate()``, re-checked on every change signal and, unless
+        ``signaled`` (it turns true only with a signal: the robot's state, the runner's
+        swaps and motions' ends), every two cycle periods as well."""
+        assert self._changes is not None
+        poll = None if signaled else self.config.cycle_period_s * 2
+        return await self._changes.wait(predicate, timeout, poll)
 
     async def _push_changes(self) -> None:
         """Push the status fields that changed to every subscriber (Klipper-style)."""
@@ -603,7 +593,7 @@ class Daemon:
         except CommandError as exc:
             raise app_error(ERR_STATE, str(exc)) from None
         await self._wait(lambda: robot.state is not RobotState.ENABLING,
-                         self.config.drives.enable_timeout_s + 0.5)
+                         self.config.drives.enable_timeout_s + 0.5, signaled=True)
         if robot.state is not RobotState.ENABLED:
             faults = robot.snapshot()["faults"]
             raise app_error(ERR_STATE, f"enable failed, state {robot.state.value}: "
@@ -618,7 +608,7 @@ class Daemon:
     async def _api_estop(self, params: Any) -> dict[str, Any]:
         robot = self._robot()
         robot.estop("API estop")                 # the drives are told now; the state follows
-        await self._wait(lambda: robot.state is RobotState.ESTOP, 0.5)
+        await self._wait(lambda: robot.state is RobotState.ESTOP, 0.5, signaled=True)
         return {"state": robot.state.value}
 
     async def _api_reset(self, params: Any) -> dict[str, Any]:
