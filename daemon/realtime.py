@@ -38,6 +38,26 @@ def request_fifo_for_readers(notifier: object, priority: int, what: str) -> bool
     return bool(threads) and all(request_fifo_for(t, priority, what) for t in threads)
 
 
+def name_os_threads() -> list[str]:
+    """Give every running Python thread of this process its name at the OS level too
+    (``/proc/self/task/TID/comm``, 15 bytes), so ``top -H``, ``ps -L`` and ``/proc`` tell the
+    cycle from the bus reader and the recorder. Python sets only its own name; python-can's
+    reader is named ``Notifier for bus ...`` and so shows as ``Notifier for b``. The main
+    thread keeps the process's name (``ps``, ``pidof``, systemd show that one). Returns the
+    names set; a thread gone meanwhile or a refused write is skipped."""
+    named = []
+    for thread in threading.enumerate():
+        if thread.native_id is None or thread is threading.main_thread():
+            continue
+        try:
+            with open(f"/proc/self/task/{thread.native_id}/comm", "w") as comm:
+                comm.write(thread.name[:15])
+        except OSError:
+            continue
+        named.append(thread.name[:15])
+    return named
+
+
 def _set_fifo(tid: int, priority: int, what: str) -> bool:
     if priority <= 0:
         return False

@@ -42,6 +42,7 @@ from daemon.path_check import PathChecker
 from daemon.cycle import BusSyncClock, CycleThread
 from daemon.drivebus import connect_bus, make_drives
 from daemon.memory import trim_heap
+from daemon.realtime import name_os_threads
 from daemon.notify import SystemdNotifier
 from daemon.robot import CommandError, Robot, RobotState
 from daemon.simlink import SimLink
@@ -196,6 +197,7 @@ class Daemon:
         self._register_api()
         trim_heap()
         await self.api.start()
+        name_os_threads()            # top -H shows which thread takes the CPU
         self.notifier.ready(f"{self.robot.state.value}: {len(drives)} drives up, motion disabled")
         log.info("desectd.ready", socket=self.api.path, state=self.robot.state.value)
 

@@ -59,3 +59,20 @@ def test_another_running_thread_can_be_put_under_fifo_by_its_kernel_id() -> None
         t.join(10)
     assert seen == [os.SCHED_FIFO if granted else os.SCHED_OTHER]
     assert os.sched_getscheduler(0) == os.SCHED_OTHER          # the caller untouched
+
+
+def test_every_python_thread_gets_its_name_at_the_os_level_too() -> None:
+    ready, done = threading.Event(), threading.Event()
+    thread = threading.Thread(target=lambda: (ready.set(), done.wait()), name="a-long-thread-name")
+    thread.start()
+    try:
+        ready.wait()
+        named = realtime.name_os_threads()
+        with open(f"/proc/self/task/{thread.native_id}/comm") as comm:
+            assert comm.read().strip() == "a-long-thread-n"          # the kernel keeps 15 bytes
+        assert "a-long-thread-n" in named and "MainThread" not in named   # the process's name
+        with open(f"/proc/self/task/{os.getpid()}/comm") as comm:
+            assert comm.read().strip() != "MainThread"
+    finally:
+        done.set()
+        thread.join()
