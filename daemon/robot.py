@@ -790,23 +790,30 @@ class Robot:
 
     # ----------------------------------------------------------------------- status
     def snapshot(self) -> dict[str, Any]:
-        now = time.monotonic()
+        """State, axes and faults for ``status``. The cycle's lock is held only to copy what
+        the cycle changes under it: a reader at normal priority that the machine keeps off a
+        core, or that loses the interpreter lock, while it builds the dicts must not hold
+        the next cycle up (the drives' own fields come from the bus reader, unlocked)."""
         with self._lock:
-            axes = []
-            for axis in self.axes:
-                d = axis.drive
-                age = d.heartbeat_age(now)
-                axes.append({
-                    "name": d.cfg.name, "node_id": d.node_id,
-                    "cia402_state": d.driver.last_state.value if d.driver.last_state else None,
-                    "position_counts": d.position, "target_counts": axis.target,
-                    "counts_per_unit": axis.cfg.counts_per_unit, "unit": axis.cfg.unit,
-                    "statusword": d.statusword, "nmt_state": d.nmt_state,
-                    "heartbeat_age_ms": None if age is None else round(age * 1000.0, 1),
-                    "last_emcy": None if d.last_emcy is None else {
-                        "code": d.last_emcy.code, "text": d.last_emcy.text,
-                        "time": d.last_emcy.time},
-                    "fault_info": self.fault_info.get(d.node_id),
-                })
-            return {"state": self.state.value, "axes": axes,
-                    "faults": [f.as_dict() for f in self.faults]}
+            state = self.state.value
+            targets = [axis.target for axis in self.axes]
+            faults = list(self.faults)
+            fault_info = dict(self.fault_info)
+        now = time.monotonic()
+        axes = []
+        for axis, target in zip(self.axes, targets):
+            d = axis.drive
+            age = d.heartbeat_age(now)
+            axes.append({
+                "name": d.cfg.name, "node_id": d.node_id,
+                "cia402_state": d.driver.last_state.value if d.driver.last_state else None,
+                "position_counts": d.position, "target_counts": target,
+                "counts_per_unit": axis.cfg.counts_per_unit, "unit": axis.cfg.unit,
+                "statusword": d.statusword, "nmt_state": d.nmt_state,
+                "heartbeat_age_ms": None if age is None else round(age * 1000.0, 1),
+                "last_emcy": None if d.last_emcy is None else {
+                    "code": d.last_emcy.code, "text": d.last_emcy.text,
+                    "time": d.last_emcy.time},
+                "fault_info": fault_info.get(d.node_id),
+            })
+        return {"state": state, "axes": axes, "faults": [f.as_dict() for f in faults]}

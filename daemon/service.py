@@ -444,15 +444,14 @@ class Daemon:
             log.warning("redundancy.off", reason="the config lacks a kinematic axis",
                         needed=list(KINEMATIC_AXES))
             return
-        kin = [self.config.axis(n) for n in KINEMATIC_AXES]
-        cpu = [a.counts_per_unit for a in kin]
+        cpu = [self.config.axis(n).counts_per_unit for n in KINEMATIC_AXES]
         while True:
             await asyncio.sleep(1.0 / self.config.tracker.rate_hz)
             if robot.state is not RobotState.ENABLED:
                 check.reset()
                 continue
-            positions = {a["name"]: a["position_counts"] for a in robot.snapshot()["axes"]}
-            q = counts_to_joints([positions[a.name] for a in kin], geom, cpu)
+            _, measured = robot.kinematic_commands()     # no lock the cycle takes
+            q = counts_to_joints(measured, geom, cpu)
             model_p, _ = fk(q, geom)
             sample, handle = tracker.tip()
             seen = None if handle is None else tracker.status()["pose"]["position"]
