@@ -29,9 +29,16 @@ async def _exercise() -> None:
                                    atol=1e-6)                     # the twin at rest: one pose
         assert "drives" in info and "drives" not in await link.truth()
 
+        reader = stream[0]
+        awaiting_reply = asyncio.Event()
+        read_reply = reader.readline
+
+        async def readline() -> bytes:
+            awaiting_reply.set()
+            return await read_reply()
+        reader.readline = readline                  # type: ignore[method-assign]
         cut = asyncio.create_task(link.info())
-        while link._lock.locked() is False:         # until the request is on its way
-            await asyncio.sleep(0)
+        await awaiting_reply.wait()                 # the request is sent, its reply not read
         cut.cancel()
         try:
             await cut

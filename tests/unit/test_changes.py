@@ -24,8 +24,17 @@ def test_a_signal_from_another_thread_wakes_every_waiter() -> None:
     async def main() -> list[bool]:
         changes = ChangeSignal(asyncio.get_running_loop())
         flag = threading.Event()
-        waiters = [asyncio.create_task(changes.wait(flag.is_set, 30.0)) for _ in range(3)]
-        await asyncio.sleep(0)                      # all three are waiting now
+        checked = 0
+        all_checked = asyncio.Event()
+
+        def flipped() -> bool:
+            nonlocal checked
+            checked += 1
+            if checked == 3:
+                all_checked.set()
+            return flag.is_set()
+        waiters = [asyncio.create_task(changes.wait(flipped, 30.0)) for _ in range(3)]
+        await all_checked.wait()                    # all three have looked and now wait
         _flip_in_thread(flag, changes).join()
         return list(await asyncio.gather(*waiters))
     assert asyncio.run(main()) == [True, True, True]
@@ -38,13 +47,16 @@ def test_without_a_signal_only_a_polling_waiter_sees_the_change_before_its_timeo
         flag = threading.Event()
         checks = 0
 
+        first_check = asyncio.Event()
+
         def flipped() -> bool:
             nonlocal checks
             checks += 1
+            first_check.set()
             return flag.is_set()
         t0 = loop.time()
         quiet = asyncio.create_task(changes.wait(flipped, 0.3))            # no poll
-        await asyncio.sleep(0)
+        await first_check.wait()                    # it has looked once and now waits
         _flip_in_thread(flag, None).join()          # true now, but nobody signalled
         polled = await changes.wait(flag.is_set, 30.0, poll_s=0.01)
         seen = await quiet
