@@ -86,9 +86,7 @@ def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: bool 
         t0 = time.monotonic()
         swapped.append(_window(client, partial(swap_block, block)))
         control.append(_window(client, partial(time.sleep, time.monotonic() - t0)))
-    status = client.call("status")
-    motion = status["controller"]["motion"]
-    still_driving = bool(motion and motion["running"])
+    still_driving = running(client.call("status"))
     tracker.join(period + 10.0)
     final = client.call("status")
     results: dict[str, Any] = {
