@@ -12,6 +12,8 @@ PUSH = [{"op": "hold", "duration_s": 0.3},
         {"op": "hold", "duration_s": 0.5},
         {"op": "clutch", "pressed": True},
         {"op": "reach", "position": [0.0, 0.0, 0.0], "duration_s": 1.0}]
+CLUTCH_AT_S = 0.3 + 2.5 + 0.5  # script time of the clutch press: a stale sample on a slow
+                               # host also disengages (hold) for a step, mid-reach
 
 
 def _wait(d, predicate, timeout=40.0):
@@ -33,7 +35,8 @@ def test_the_master_moves_the_tip_scaled_and_clutch_freezes_it(enabled) -> None:
         d.call("teleop.scale", {"scale": 0.5})
     assert err.value.code == -32001
     clutched = _wait(d, lambda s: s["teleop"]["engaged_steps"] > 0   # was engaged, now
-                     and not s["teleop"]["engaged"])                 # the clutch is pressed
+                     and not s["teleop"]["engaged"]                  # the clutch is pressed
+                     and s["teleop"]["master"]["script_time_s"] >= CLUTCH_AT_S)
     moved = np.array(clutched["teleop"]["desired"]["position"]) - p0
     np.testing.assert_allclose(moved, [0.0, 6.0, 6.0], atol=0.3)    # 0.3 × (20 mm away, up)
     d.call("teleop.scale", {"scale": 0.5})                # fine while clutched
