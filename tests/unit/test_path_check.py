@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import select
 import signal
 import subprocess
 import sys
@@ -18,6 +17,7 @@ from controllers.trajectory import PoseMove
 from daemon.config import load_config
 from daemon.path_check import PathChecker, PathCheckUnavailable
 from safety.workspace import Dome
+from tests.processes import ended, exit_event, gone_within
 
 CTX = ControlContext.from_config(load_config("config/sim.toml"))
 
@@ -31,28 +31,6 @@ def checker() -> Iterator[PathChecker]:
     c = PathChecker()
     yield c
     c.close()
-
-
-def _exit_event(pid: int) -> int | None:
-    """A pidfd that turns readable when ``pid`` ends, also for a process that is not our child
-    (a zombie counts as ended); None when it is gone already."""
-    try:
-        return os.pidfd_open(pid)
-    except ProcessLookupError:
-        return None
-
-
-def _ended(event: int | None, timeout_s: float) -> bool:
-    return event is None or bool(select.select([event], [], [], timeout_s)[0])
-
-
-def _gone_within(pid: int, timeout_s: float) -> bool:
-    event = _exit_event(pid)
-    try:
-        return _ended(event, timeout_s)
-    finally:
-        if event is not None:
-            os.close(event)
 
 
 def test_the_check_runs_in_another_process_and_answers_as_in_process(checker) -> None:
@@ -74,7 +52,7 @@ def test_a_killed_checker_is_replaced_by_the_next_request(checker) -> None:
     first = checker.pid
     assert first is not None
     os.kill(first, signal.SIGKILL)
-    assert _gone_within(first, 10.0)
+    assert gone_within(first, 10.0)
     assert checker.check(_move([3.0, 10.0, 2.0]), 0.0, np.zeros(6), CTX, Dome()).samples > 50
     assert checker.pid not in (None, first)
 
@@ -83,7 +61,7 @@ def test_after_close_a_request_is_refused_not_restarted(checker) -> None:
     checker.start()
     pid = checker.pid
     checker.close()
-    assert pid is not None and _gone_within(pid, 10.0)
+    assert pid is not None and gone_within(pid, 10.0)
     with pytest.raises(PathCheckUnavailable, match="stopping"):
         checker.check(_move([3.0, 10.0, 2.0]), 0.0, np.zeros(6), CTX, Dome())
 
@@ -97,12 +75,12 @@ def test_the_checker_ends_when_its_daemon_is_killed() -> None:
     try:
         assert owner.stdout is not None
         child = int(owner.stdout.readline())
-        event = _exit_event(child)             # opened while the owner still holds the child
-        assert event is not None and not _ended(event, 0.0)
+        event = exit_event(child)             # opened while the owner still holds the child
+        assert event is not None and not ended(event, 0.0)
     finally:
         owner.kill()
         owner.wait()
     try:
-        assert _ended(event, 20.0), "the path checker outlived its daemon"
+        assert ended(event, 20.0), "the path checker outlived its daemon"
     finally:
         os.close(event)

@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import io
 import json
+import os
+import signal
+import subprocess
+import sys
 import threading
 
 import pytest
@@ -11,10 +16,12 @@ import websockets
 from mcap.reader import make_reader
 
 from controllers.kinematics import RobotGeometry
-from daemon import telemetry
+from daemon import mcap_writer, telemetry
 from daemon.live import LiveView
 from daemon.telemetry import Recorder
 from daemon.telemetry_schema import CYCLE_TOPIC, METADATA_NAME
+from tests.processes import gone_within
+from tools.lib.recording import open_recording
 
 AXES = 7
 
@@ -87,6 +94,98 @@ def test_a_row_that_cannot_be_expanded_is_counted_and_the_rest_recorded(tmp_path
     rec.close()
     assert [m["cycle"] for m in _messages(tmp_path / "r.mcap")] == [0, 2]
     assert rec.errors == 1
+
+
+class RowsSeen:
+    """The live view's hook as a probe: the recorder thread calls it for each row it has
+    encoded, in order, so row k+1 seen means the batch with row k went to a writer."""
+
+    def __init__(self) -> None:
+        self.last = -1
+        self._changed = threading.Condition()
+
+    def __call__(self, msg: dict) -> None:
+        with self._changed:
+            self.last = msg["cycle"]
+            self._changed.notify_all()
+
+    def wait(self, cycle: int) -> bool:
+        with self._changed:
+            return self._changed.wait_for(lambda: self.last >= cycle, 20)
+
+
+def _record_sent(rec: Recorder, seen: RowsSeen, start: int, n: int) -> None:
+    """Record cycles start..start+n-1 and return once they are down a writer's pipe (or
+    counted as dropped): once they are seen, one more row, recorded then and seen, is in
+    a later batch."""
+    _record(rec, n, start)
+    assert seen.wait(start + n - 1)
+    _record(rec, 1, start + n)
+    assert seen.wait(start + n)
+
+
+def test_a_lost_writer_is_replaced_and_the_recording_goes_on_in_a_new_file(tmp_path) -> None:
+    seen = RowsSeen()
+    rec = Recorder(tmp_path / "r.mcap", {"axes": json.dumps(["a"] * AXES)}, _expand,
+                   lambda: None, seen)
+    rec.write_metadata("desectbot.models", {"gru": "abc"})
+    _record_sent(rec, seen, 0, 100)
+    first = rec.writer_pid
+    os.kill(first, signal.SIGKILL)
+    assert gone_within(first, 10)
+    _record_sent(rec, seen, 101, 1)           # a batch that finds the pipe broken
+    _record(rec, 98, start=103)
+    rec.close()
+    status = rec.status()
+    assert status["writer_restarts"] == 1 and rec.writer_pid is None
+    assert rec.path == telemetry.continued_path(tmp_path / "r.mcap", 1) != tmp_path / "r.mcap"
+    msgs = _messages(rec.path)
+    assert msgs and msgs[0]["cycle"] in (101, 102) and status["dropped"] >= 1
+    assert [m["cycle"] for m in msgs] == list(range(msgs[0]["cycle"], 201))
+    with open(rec.path, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert meta[METADATA_NAME]["axes"] == json.dumps(["a"] * AXES)       # the first file's
+    assert meta["desectbot.models"] == {"gru": "abc"}
+
+
+def test_a_recorder_killed_outright_leaves_a_complete_file(tmp_path) -> None:
+    """SIGKILL to the recording process: the writer sees its input end and finishes the
+    file with everything that had been sent."""
+    script = f"""
+import json, os, signal, sys
+from pathlib import Path
+from tests.unit.test_telemetry import RowsSeen, Recorder, _expand, _record_sent
+seen = RowsSeen()
+rec = Recorder(Path({str(tmp_path / "k.mcap")!r}), {{}}, _expand, lambda: None, seen)
+_record_sent(rec, seen, 0, 500)
+print(rec.writer_pid, flush=True)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    assert gone_within(int(proc.stdout), 20)
+    recording = open_recording(tmp_path / "k.mcap")
+    assert not recording.truncated
+    assert [m["cycle"] for m in _messages(tmp_path / "k.mcap")][:500] == list(range(500))
+
+
+def test_a_writer_that_cannot_open_its_file_is_a_clear_error(tmp_path) -> None:
+    (tmp_path / "r.mcap").mkdir()
+    with pytest.raises(telemetry.WriterLost, match="did not start"):
+        Recorder(tmp_path / "r.mcap", {}, _expand, lambda: None)
+
+
+def test_the_writer_leaves_out_a_frame_cut_short_and_refuses_an_unknown_kind(tmp_path,
+                                                                           monkeypatch) -> None:
+    monkeypatch.setattr(sys, "stdout", io.TextIOWrapper(io.BytesIO()))   # its ready line
+    whole = mcap_writer.frame(mcap_writer.MESSAGE, b'{"cycle": 0}', 5)
+    cut = mcap_writer.frame(mcap_writer.MESSAGE, b'{"cycle": 1}', 6)[:-3]
+    assert mcap_writer.copy_frames(io.BytesIO(whole + cut), tmp_path / "a.mcap") == 1
+    assert [m["cycle"] for m in _messages(tmp_path / "a.mcap")] == [0]
+    with pytest.raises(ValueError, match="unknown frame kind 9"):
+        mcap_writer.copy_frames(io.BytesIO(whole + mcap_writer.frame(9, b"x")), tmp_path / "b.mcap")
+    assert [m["cycle"] for m in _messages(tmp_path / "b.mcap")] == [0]     # closed all the same
 
 
 def test_prune_keeps_the_newest(tmp_path) -> None:

@@ -5,8 +5,8 @@ Two parts, both printed and written as flat JSON (docs/bench.md):
 * in process: :meth:`daemon.telemetry.Recorder.record` (what the cycle pays) timed per call
   with the daemon's own row shapes, while the recorder thread writes them;
 * end to end: a ``desectd --sim`` that records and serves the live view while the robot tracks
-  a circle; the recorder thread's CPU time over the window as a share of one core (from
-  ``status.telemetry.recorder_cpu_s``), then, after the daemon stopped, the file read back:
+  a circle; the recorder thread's and the writer process's CPU time over the window as
+  shares of one core (``status.telemetry.recorder_cpu_s``, ``writer_cpu_s``), then, after the daemon stopped, the file read back:
   cycles that ran but are missing (gaps of ``seq``) and deadlines the loop skipped.
 """
 
@@ -70,9 +70,11 @@ def run_telemetry_bench(key: bytes | None, seconds: float) -> dict[str, Any]:
         wall = time.monotonic() - t0
         live_url = after["telemetry"]["live_url"]
     cpu = after["telemetry"]["recorder_cpu_s"] - before["telemetry"]["recorder_cpu_s"]
+    writer_cpu = after["telemetry"]["writer_cpu_s"] - before["telemetry"]["writer_cpu_s"]
     cycles = load_cycles(path)
     return {"seconds": round(wall, 2), "live": live_url is not None,
             "recorder_cpu_percent_of_core": round(100.0 * cpu / wall, 2),
+            "writer_cpu_percent_of_core": round(100.0 * writer_cpu / wall, 2),
             "cycles_recorded": len(cycles),
             "lost_cycles": sum(g.missing for g in cycles.lost()),
             "skipped_deadlines": sum(g.missing for g in cycles.skipped()),
