@@ -354,14 +354,14 @@ def _chain(q: FloatArray, geom: RobotGeometry, with_jacobian: bool
     if not with_jacobian:
         return p, R, None
 
+    # Row k of w @ hat(r) is w[k] x r; np.cross would cost ~5x for these small pairs, and
+    # the Jacobian is in every IK iteration of every controller step.
     J = np.zeros((6, 6))
-    for k in range(2):                            # segment 1: theta_x1, theta_y1
-        J[:3, k] = Rphi @ (dp1[k] + np.cross(w1[k], rest1))
-        J[3:, k] = Rphi @ w1[k]
-    for k in range(2):                            # segment 2: theta_x2, theta_y2
-        J[:3, 2 + k] = Rb2 @ (dp2[k] + np.cross(w2[k], tool2))
-        J[3:, 2 + k] = Rb2 @ w2[k]
-    J[:3, 4] = np.cross(ez, p)                    # phi: rotation about the base axis
+    J[:3, :2] = Rphi @ (dp1 + w1 @ hat(rest1)).T  # segment 1: theta_x1, theta_y1
+    J[3:, :2] = Rphi @ w1.T
+    J[:3, 2:4] = Rb2 @ (dp2 + w2 @ hat(tool2)).T  # segment 2: theta_x2, theta_y2
+    J[3:, 2:4] = Rb2 @ w2.T
+    J[:3, 4] = (-p[1], p[0], 0.0)                 # phi: ez x p, rotation about the base axis
     J[3:, 4] = ez
     J[:3, 5] = ez                                 # d: translation along the base axis
     return p, R, J
