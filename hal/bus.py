@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import socket
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
@@ -39,6 +41,48 @@ def open_bus(cfg: BusConfig, port: int | None = None) -> can.BusABC:
     return can.Bus(interface=cfg.interface, **kwargs)
 
 
+_LIBC = ctypes.PyDLL(None, use_errno=True)     # PyDLL: a call keeps the interpreter lock
+_LIBC.send.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_size_t, ctypes.c_int]
+_LIBC.send.restype = ctypes.c_ssize_t
+_LIBC.recv.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_size_t, ctypes.c_int]
+_LIBC.recv.restype = ctypes.c_ssize_t
+_NOW = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
+
+
+class LockHoldingSocket:
+    """The bus's TCP socket, whose sends and reads of data already there keep the
+    interpreter lock.
+
+    Python gives the lock up around every socket call, and getting it back costs the
+    calling thread a hand-over whenever another thread wants it: with a CPU-bound thread
+    in the process, 137 µs p50 for a 300-byte send from a FIFO thread, against 17 µs for
+    the system call itself. The cycle sends twice a period (SYNC, its RPDOs) and the bus
+    reader reads once per wake-up, each on the path from a deadline to its TPDOs. A call
+    that would block (the peer's window full, nothing to read) is left to the plain
+    socket, which waits with the lock released as before; so does any error, which the
+    plain call then raises as it always did.
+    """
+
+    def __init__(self, sock: socket.socket) -> None:
+        self._sock = sock
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def sendall(self, data: bytes) -> None:
+        sent = _LIBC.send(self._sock.fileno(), data, len(data), _NOW)
+        if sent < len(data):
+            self._sock.sendall(data[max(sent, 0):])
+
+    def recv(self, size: int) -> bytes:
+        buffer = ctypes.create_string_buffer(size)
+        got = _LIBC.recv(self._sock.fileno(), buffer, size, _NOW)
+        return buffer.raw[:got] if got > 0 else self._sock.recv(size)
+
+    def __getattr__(self, name: str) -> Any:      # setsockopt, close, getsockname, ...
+        return getattr(self._sock, name)
+
+
 class CorkingSocketcandBus(SocketCanDaemonBus):
     """socketcand whose frames sent inside :meth:`corked` leave in one TCP write.
 
@@ -52,6 +96,9 @@ class CorkingSocketcandBus(SocketCanDaemonBus):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self._cork = threading.local()          # .lines: this thread's held frames, or None
+        # python-can keeps the socket in a private attribute (pinned version; checked here)
+        plain = self.__dict__["_SocketCanDaemonBus__socket"]
+        self._SocketCanDaemonBus__socket = LockHoldingSocket(plain)
 
     @contextmanager
     def corked(self) -> Iterator[None]:

@@ -10,7 +10,7 @@ import can
 import pytest
 
 from daemon.config import load_config
-from hal.bus import CorkingSocketcandBus, corked, open_bus
+from hal.bus import CorkingSocketcandBus, LockHoldingSocket, corked, open_bus
 from hal.sim.hub import CanHub
 
 pytestmark = pytest.mark.timeout(60)
@@ -120,3 +120,44 @@ def test_frames_one_read_of_a_client_brings_reach_a_receiver_in_one_write(hub: C
     finally:
         receiver.close()
         sender.close()
+
+def test_the_lock_holding_socket_sends_whole_what_the_socket_cannot_take_at_once() -> None:
+    a, b = socket.socketpair()
+    a.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+    data = bytes(range(256)) * 4096                  # 1 MiB: far more than one send takes
+    got = bytearray()
+
+    def read_all() -> None:
+        while chunk := b.recv(65536):
+            got.extend(chunk)
+
+    reader = threading.Thread(target=read_all)
+    reader.start()
+    LockHoldingSocket(a).sendall(data)
+    a.close()
+    reader.join(WAIT_S)
+    assert bytes(got) == data
+    b.close()
+
+
+def test_the_lock_holding_socket_reads_what_is_there_waits_for_more_and_sees_the_end() -> None:
+    a, b = socket.socketpair()
+    sock = LockHoldingSocket(b)
+    a.sendall(b"< frame >")
+    assert sock.recv(1024) == b"< frame >"                  # there already: read at once
+    later = threading.Thread(target=a.sendall, args=(b"< next >",))
+    later.start()
+    assert sock.recv(1024) == b"< next >"                   # nothing there: waits, as a socket
+    later.join()
+    a.close()
+    assert sock.recv(1024) == b""                           # the peer closed
+    assert sock.fileno() == b.fileno() and sock.getsockname() == b.getsockname()
+    b.close()
+
+
+def test_an_error_on_the_lock_holding_socket_is_the_plain_sockets() -> None:
+    a, b = socket.socketpair()
+    b.close()
+    with pytest.raises(BrokenPipeError):
+        LockHoldingSocket(a).sendall(b"x" * 100)
+    a.close()
