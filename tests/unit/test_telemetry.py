@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import pytest
 import websockets
@@ -162,7 +163,7 @@ print(rec.writer_pid, flush=True)
 os.kill(os.getpid(), signal.SIGKILL)
 """
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=60)
+                          timeout=60, cwd=Path(__file__).resolve().parents[2])   # imports tests.
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     assert gone_within(int(proc.stdout), 20)
     recording = open_recording(tmp_path / "k.mcap")
