@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import structlog
 
@@ -49,13 +50,30 @@ def name_os_threads() -> list[str]:
     for thread in threading.enumerate():
         if thread.native_id is None or thread is threading.main_thread():
             continue
-        try:
-            with open(f"/proc/self/task/{thread.native_id}/comm", "w") as comm:
-                comm.write(thread.name[:15])
-        except OSError:
-            continue
-        named.append(thread.name[:15])
+        if _name_os_thread(thread.native_id, thread.name):
+            named.append(thread.name[:15])
     return named
+
+
+def name_this_os_thread() -> None:
+    """The calling thread's name at the OS level: for threads started after
+    :func:`name_os_threads` ran, such as a pool's, which start on demand."""
+    _name_os_thread(threading.get_native_id(), threading.current_thread().name)
+
+
+def named_worker_pool() -> ThreadPoolExecutor:
+    """asyncio's default executor (``to_thread``) with threads ``worker_N`` that show so in
+    ``top -H`` from their start; asyncio's own are ``asyncio_N`` to Python only."""
+    return ThreadPoolExecutor(thread_name_prefix="worker", initializer=name_this_os_thread)
+
+
+def _name_os_thread(native_id: int, name: str) -> bool:
+    try:
+        with open(f"/proc/self/task/{native_id}/comm", "w") as comm:
+            comm.write(name[:15])
+    except OSError:                    # a thread gone meanwhile, or no /proc
+        return False
+    return True
 
 
 def _set_fifo(tid: int, priority: int, what: str) -> bool:

@@ -42,7 +42,7 @@ from daemon.path_check import PathChecker
 from daemon.cycle import BusSyncClock, CycleThread
 from daemon.drivebus import connect_bus, make_drives
 from daemon.memory import trim_heap
-from daemon.realtime import name_os_threads
+from daemon.realtime import name_os_threads, named_worker_pool
 from daemon.notify import SystemdNotifier
 from daemon.robot import CommandError, Robot, RobotState
 from daemon.simlink import SimLink
@@ -150,6 +150,7 @@ class Daemon:
     async def start(self) -> None:
         """Connect, bring the drives up, start the cycle and the API."""
         self._loop = asyncio.get_running_loop()
+        self._loop.set_default_executor(named_worker_pool())
         self._changes = ChangeSignal(self._loop)
         port = self.sim.endpoint["can_endpoint"]["port"] if self.sim else None
         self.reader_realtime = connect_bus(self.network, self.config, port)

@@ -76,3 +76,12 @@ def test_every_python_thread_gets_its_name_at_the_os_level_too() -> None:
     finally:
         done.set()
         thread.join()
+
+
+def test_the_worker_pools_threads_are_named_at_the_os_level_as_they_start() -> None:
+    def comm() -> str:
+        with open(f"/proc/self/task/{threading.get_native_id()}/comm") as f:
+            return f.read().strip()
+
+    with realtime.named_worker_pool() as pool:
+        assert pool.submit(comm).result(10) == "worker_0"
