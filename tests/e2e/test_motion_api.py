@@ -131,11 +131,12 @@ def test_the_swap_bench_swaps_in_blocks_while_the_circle_runs(daemon_sim) -> Non
     from tools.lib.swapbench import run_swap_bench
 
     with ApiClient(daemon_sim.socket) as client:
-        r = run_swap_bench(client, load_key(KEY_FILE), swaps=10, load=False)
+        r = run_swap_bench(client, load_key(KEY_FILE), swaps=10, load="process")
     assert r["swap_count"] == 10 and r["swap_controllers"] >= 3
     assert r["swap_blocks_cycles"] > 0 and r["control_blocks_cycles"] > 0
     assert r["swap_faults"] == 0 and r["swap_fallbacks"] == 0 and r["swap_motion_error"] is None
     assert r["swap_all_while_driving"] == 1
+    assert r["swap_under_load"] == 1 and r["swap_load_in_process"] == 0
     names = [c["name"] for c in daemon_sim.call("controller.list")
              if c["kind"] in ("jacobian", "mpc", "fnn", "lstm", "gru")]
     assert daemon_sim.call("status")["controller"]["active"] == names[10 % len(names)]

@@ -1,7 +1,7 @@
 """Hot swaps under load: controller.activate while a controller drives the robot.
 
-With a slow circle being tracked and a CPU-bound thread in the daemon (``sim.load``), the
-active controller is swapped ``swaps`` times through the API, in blocks of ``SWAPS_PER_BLOCK``
+With a slow circle being tracked and a CPU-bound thread in the daemon (``sim.load``; or the
+same load as a process beside it, or none), the active controller is swapped ``swaps`` times through the API, in blocks of ``SWAPS_PER_BLOCK``
 back to back. Each block of swaps is followed by a *control block* as long with no swap; the
 cycle's counters are read at each block's ends. Why alternate: this VM misses deadlines by
 itself (docs/bench.md) and how often drifts within minutes, so only blocks taken in turn
@@ -15,6 +15,8 @@ faults and whether the circle outlasted the blocks.
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 import time
 from functools import partial
@@ -50,10 +52,18 @@ def _totals(prefix: str, windows: list[np.ndarray]) -> dict[str, int]:
     return out
 
 
-def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: bool = True
+LOADS = ("thread", "process", "none")
+
+
+def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: str = "thread"
                    ) -> dict[str, Any]:
+    """``load``: ``thread``, a CPU-bound thread in the daemon (``sim.load``: it shares the
+    cycle's interpreter lock); ``process``, the same load as a process of its own beside
+    the daemon (another program on the cart's PC: it only competes for a core); ``none``."""
     if swaps < 1:
         raise SystemExit("--swaps must be at least 1")
+    if load not in LOADS:
+        raise SystemExit(f"--load must be one of {', '.join(LOADS)}")
     ready_robot(client, key)
     names = [c["name"] for c in client.call("controller.list")
              if c["kind"] in ("jacobian", "mpc", "fnn", "lstm", "gru")]
@@ -62,8 +72,12 @@ def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: bool 
     period = 4.0 + swaps * SECONDS_PER_SWAP
     tracker = threading.Thread(target=lambda: client_track(client.path, period), daemon=True)
     tracker.start()
-    if load:
+    burner = None
+    if load == "thread":
         client.call("sim.load", {"seconds": period})
+    elif load == "process":
+        burner = subprocess.Popen([sys.executable, "-m", "daemon.cpuload", str(period)],
+                                  stdout=subprocess.DEVNULL)
     def running(status: dict[str, Any]) -> bool:
         motion = status["controller"]["motion"]
         return bool(motion and motion["running"])
@@ -88,6 +102,9 @@ def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: bool 
         control.append(_window(client, partial(time.sleep, time.monotonic() - t0)))
     still_driving = running(client.call("status"))
     tracker.join(period + 10.0)
+    if burner is not None:
+        burner.terminate()
+        burner.wait(10.0)
     final = client.call("status")
     results: dict[str, Any] = {
         "swap_count": swaps, "swap_controllers": len(names),
@@ -102,7 +119,8 @@ def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: bool 
         "swap_faults": len(final["faults"]),
         "swap_fault_messages": [f["message"] for f in final["faults"]],
         "swap_motion_error": (final["controller"]["motion"] or {}).get("error"),
-        "swap_under_load": int(load),
+        "swap_under_load": int(load != "none"),
+        "swap_load_in_process": int(load == "thread"),
         "swap_all_while_driving": int(still_driving),   # the circle outlasted the blocks
     })
     return results
