@@ -32,6 +32,7 @@ from typing import Any, Callable
 import structlog
 
 from daemon.mcap_writer import MESSAGE, READY_LINE, frame, metadata_frame
+from daemon.procstat import process_cpu_s
 from daemon.telemetry_schema import METADATA_NAME
 
 log = structlog.get_logger(__name__)
@@ -103,10 +104,9 @@ class WriterProcess:
     def cpu_s(self) -> float:
         """Its CPU time so far (user + system; 0.0 where /proc has none)."""
         try:
-            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-        except (OSError, IndexError):
+            return process_cpu_s(self.proc.pid)
+        except OSError:
             return 0.0
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
     def close(self) -> int | None:
         """End its input and wait for it to finish the file; its exit code."""
@@ -180,7 +180,7 @@ class Recorder:
         writer = self._writer
         return {"recorded": self.recorded, "dropped": self.dropped, "errors": self.errors,
                 "backlog": len(self._rows), "recorder_cpu_s": round(self.cpu_s, 3),
-                "writer_pid": None if writer is None else writer.proc.pid,
+                "writer_pid": self.writer_pid,
                 "writer_cpu_s": 0.0 if writer is None else round(writer.cpu_s(), 3),
                 "writer_restarts": max(0, self.writer_starts - 1)}
 

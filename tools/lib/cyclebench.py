@@ -13,6 +13,7 @@ import numpy as np
 
 from daemon.client import ApiClient, ApiError
 from daemon.cycle import _sleep_until
+from daemon.procstat import process_cpu_s
 from tools.lib.daemonproc import release_pendant
 
 
@@ -30,13 +31,6 @@ def timer_baseline(seconds: float, period_s: float) -> dict[str, float]:
             "timer_baseline_late_max_us": float(arr.max()),
             "timer_baseline_late_over_period": int((arr > period_s * 1e6).sum()),
             "timer_baseline_wakeups": int(arr.size)}
-
-
-def _cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    import os
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _rss_mib(pid: int) -> float:
@@ -62,7 +56,7 @@ def run_cycle_bench(client: ApiClient, seconds: float, key: bytes | None,
     pids = {"daemon": pid, "sim": sim_pid, "bus": sim_info.get("bus_pid")}
     pids = {name: p for name, p in pids.items() if p}     # a real bus has no simulator
     client.call("loop.reset_stats")
-    cpu0 = {name: _cpu_seconds(p) for name, p in pids.items()}
+    cpu0 = {name: process_cpu_s(p) for name, p in pids.items()}
     start = time.monotonic()
     rss_max = 0.0
     direction = 1
@@ -81,7 +75,7 @@ def run_cycle_bench(client: ApiClient, seconds: float, key: bytes | None,
         if sim_pid:
             bus_load.append(client.call("sim.info")["bus"]["bus_load"])
     elapsed = time.monotonic() - start
-    cpu1 = {name: _cpu_seconds(p) for name, p in pids.items()}
+    cpu1 = {name: process_cpu_s(p) for name, p in pids.items()}
     final = client.call("status")
     loop = final["loop"]
     result = {

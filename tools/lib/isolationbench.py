@@ -18,7 +18,6 @@ import asyncio
 import contextlib
 import gc
 import resource
-import subprocess
 import sys
 import threading
 import time
@@ -29,7 +28,7 @@ import canopen
 import numpy as np
 
 from daemon.config import load_config
-from daemon.cpuload import burn_cpu
+from daemon.cpuload import burn_cpu, load_process
 from daemon.cycle import CycleThread
 from daemon.drivebus import connect_bus, make_drives
 from daemon.robot import Robot
@@ -120,12 +119,8 @@ def _load(load: str, seconds: float, cpu: list[float]) -> Iterator[None]:
         thread.join()
         return
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    proc = subprocess.Popen([sys.executable, "-m", "daemon.cpuload", str(seconds)],
-                            cwd=ROOT, stdout=subprocess.PIPE)
+    proc = load_process(seconds)
     try:
-        assert proc.stdout is not None
-        if proc.stdout.readline().strip() != b"burning":
-            raise SystemExit("isolation: the load process did not start")
         yield
     finally:
         proc.wait()

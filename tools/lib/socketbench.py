@@ -111,9 +111,8 @@ def run_socket_bench(blocks: int) -> dict[str, Any]:
                         samples.append(link.round_trip())
                         time.sleep(GAP_S)
     finally:
-        burning.clear()
         stop.set()
-        burning.set()
+        burning.set()                 # let the burner see the stop
         link.close()
     for key, samples in times.items():
         us = np.asarray(samples) * 1e6

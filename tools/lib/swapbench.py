@@ -1,8 +1,8 @@
 """Hot swaps under load: controller.activate while a controller drives the robot.
 
 With a slow circle being tracked and a CPU-bound thread in the daemon (``sim.load``; or the
-same load as a process beside it, or none), the active controller is swapped ``swaps`` times through the API, in blocks of ``SWAPS_PER_BLOCK``
-back to back. Each block of swaps is followed by a *control block* as long with no swap; the
+same load as a process beside it, or none), the active controller is swapped ``swaps`` times
+through the API, in blocks of ``SWAPS_PER_BLOCK`` back to back. Each block of swaps is followed by a *control block* as long with no swap; the
 cycle's counters are read at each block's ends. Why alternate: this VM misses deadlines by
 itself (docs/bench.md) and how often drifts within minutes, so only blocks taken in turn
 under the same load show what the swaps themselves cost. Why blocks, not one window per
@@ -15,8 +15,6 @@ faults and whether the circle outlasted the blocks.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import threading
 import time
 from functools import partial
@@ -25,6 +23,7 @@ from typing import Any, Callable
 import numpy as np
 
 from daemon.client import ApiClient, status_until
+from daemon.cpuload import load_process
 from tools.lib.daemonproc import ready_robot
 
 COUNTERS = ("cycles", "missed_deadlines", "overruns", "tpdo_late_cycles")
@@ -76,8 +75,7 @@ def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: str =
     if load == "thread":
         client.call("sim.load", {"seconds": period})
     elif load == "process":
-        burner = subprocess.Popen([sys.executable, "-m", "daemon.cpuload", str(period)],
-                                  stdout=subprocess.DEVNULL)
+        burner = load_process(period)
     def running(status: dict[str, Any]) -> bool:
         motion = status["controller"]["motion"]
         return bool(motion and motion["running"])
@@ -115,7 +113,7 @@ def run_swap_bench(client: ApiClient, key: bytes | None, swaps: int, load: str =
     results["swap_excess_missed_deadlines"] = round(
         results["swap_blocks_missed_deadlines"] - rate * results["swap_blocks_cycles"], 1)
     results.update({
-        "swap_fallbacks": len(status["controller"]["fallbacks"]),
+        "swap_fallbacks": len(final["controller"]["fallbacks"]),
         "swap_faults": len(final["faults"]),
         "swap_fault_messages": [f["message"] for f in final["faults"]],
         "swap_motion_error": (final["controller"]["motion"] or {}).get("error"),
